@@ -1,0 +1,13 @@
+#!/usr/bin/env bash
+# The test command: installs what the tests need (lavapipe, onnxruntime) when missing, then
+# runs the whole suite. GPU tests run on lavapipe; with DENSA_REQUIRE_GPU=1 a missing adapter
+# fails them instead of skipping. Extra arguments go to the test runner.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+. scripts/test-env.sh
+if cargo nextest --version >/dev/null 2>&1; then
+  cargo nextest run --no-fail-fast "$@"
+  cargo test --doc --quiet
+else
+  cargo test --no-fail-fast "$@"
+fi

@@ -1,0 +1,9 @@
+//! The crate's top-level error: one variant per module error.
+
+/// Any error densa's library returns.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// Reading or writing a trajectory file.
+    #[error(transparent)]
+    Trajectory(#[from] crate::trajectory::TrajectoryError),
+}

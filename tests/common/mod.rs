@@ -1,0 +1,117 @@
+//! Shared test helpers: seeded RNG, finite differences, tolerances.
+#![allow(dead_code)]
+
+use densa::geometry::{Se3, So3};
+use glam::DVec3;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::path::PathBuf;
+
+/// A deterministic RNG for tests.
+pub fn rng(seed: u64) -> ChaCha8Rng {
+    ChaCha8Rng::seed_from_u64(seed)
+}
+
+/// A uniformly random unit vector.
+pub fn random_unit(rng: &mut ChaCha8Rng) -> DVec3 {
+    loop {
+        let v = DVec3::new(
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+        );
+        let n = v.length();
+        if n > 0.1 && n <= 1.0 {
+            return v / n;
+        }
+    }
+}
+
+/// Rotation angles that exercise the special cases: zero, tiny, small, generic, near π.
+pub const EDGE_ANGLES: [f64; 7] = [
+    0.0,
+    1e-9,
+    1e-5,
+    0.3,
+    2.5,
+    std::f64::consts::PI - 1e-4,
+    std::f64::consts::PI - 1e-7,
+];
+
+/// Poses with rotations at every [`EDGE_ANGLES`] about random axes.
+pub fn edge_poses(rng: &mut ChaCha8Rng) -> Vec<Se3> {
+    EDGE_ANGLES
+        .iter()
+        .map(|&a| {
+            let t = DVec3::new(
+                rng.random_range(-2.0..2.0),
+                rng.random_range(-2.0..2.0),
+                rng.random_range(-2.0..2.0),
+            );
+            Se3::new(So3::exp(random_unit(rng) * a), t)
+        })
+        .collect()
+}
+
+/// Central-difference Jacobian of `f: R^n → R^m` at `x` (row-major `m × n`).
+pub fn numeric_jacobian(
+    f: impl Fn(&[f64]) -> Vec<f64>,
+    x: &[f64],
+    step: f64,
+) -> Vec<Vec<f64>> {
+    let m = f(x).len();
+    let mut jac = vec![vec![0.0; x.len()]; m];
+    for k in 0..x.len() {
+        let mut xp = x.to_vec();
+        let mut xm = x.to_vec();
+        xp[k] += step;
+        xm[k] -= step;
+        let (fp, fm) = (f(&xp), f(&xm));
+        for r in 0..m {
+            jac[r][k] = (fp[r] - fm[r]) / (2.0 * step);
+        }
+    }
+    jac
+}
+
+/// Asserts that an analytic Jacobian matches central differences of `f` at `x`:
+/// `assert_jacobians!(f, x, analytic, step = 1e-6, tol = 1e-6)`. The tolerance is absolute
+/// on entries scaled by `max(1, |entry|)`.
+#[macro_export]
+macro_rules! assert_jacobians {
+    ($f:expr, $x:expr, $analytic:expr, step = $step:expr, tol = $tol:expr) => {{
+        let numeric = $crate::common::numeric_jacobian($f, &$x, $step);
+        let analytic: Vec<Vec<f64>> = $analytic;
+        assert_eq!(numeric.len(), analytic.len(), "row count");
+        for (r, (nr, ar)) in numeric.iter().zip(&analytic).enumerate() {
+            assert_eq!(nr.len(), ar.len(), "column count of row {r}");
+            for (c, (n, a)) in nr.iter().zip(ar).enumerate() {
+                let scale = n.abs().max(a.abs()).max(1.0);
+                assert!(
+                    (n - a).abs() <= $tol * scale,
+                    "Jacobian entry ({r},{c}): analytic {a} vs numeric {n} at x = {:?}",
+                    $x
+                );
+            }
+        }
+    }};
+}
+
+/// Root of the shared datasets (`DENSA_DATA`, default `../shared/data`), or None with a
+/// printed reason when the default is absent. When `DENSA_DATA` is set explicitly (as CI
+/// does) a missing folder fails the test instead of skipping it.
+pub fn data_root(test: &str) -> Option<PathBuf> {
+    let explicit = std::env::var_os("DENSA_DATA").map(PathBuf::from);
+    let root = explicit
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data"));
+    if explicit.is_some() && !root.is_dir() {
+        panic!("{test}: DENSA_DATA={} is not a directory", root.display());
+    }
+    if root.is_dir() {
+        Some(root)
+    } else {
+        println!("skipping {test}: dataset root {} not found (set DENSA_DATA)", root.display());
+        None
+    }
+}
