@@ -3,6 +3,9 @@
 /// Any error densa's library returns.
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
+    /// Reading datasets, images, calibration or point clouds.
+    #[error(transparent)]
+    Dataset(#[from] crate::io::DatasetError),
     /// Reading or writing a trajectory file.
     #[error(transparent)]
     Trajectory(#[from] crate::trajectory::TrajectoryError),

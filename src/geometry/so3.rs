@@ -16,6 +16,9 @@ use std::ops::Mul;
 /// Below this angle (radians) the closed forms switch to Taylor series.
 pub const SMALL_ANGLE: f64 = 1e-6;
 
+/// `|‖q‖² − 1|` below which a quaternion is taken as unit and kept as given.
+const UNIT_NORM_TOL: f64 = 4.0 * f64::EPSILON;
+
 /// A rotation in 3D, stored as a unit quaternion.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct So3 {
@@ -79,9 +82,14 @@ impl So3 {
     /// The identity rotation.
     pub const IDENTITY: Self = Self { q: DQuat::IDENTITY };
 
-    /// From any non-zero quaternion (normalised here).
+    /// From any non-zero quaternion (normalised here, unless it is already unit to within a
+    /// few ulp, so that storage round trips are bit-exact).
     pub fn from_quat(q: DQuat) -> Self {
-        Self { q: q.normalize() }
+        if (q.length_squared() - 1.0).abs() <= UNIT_NORM_TOL {
+            Self { q }
+        } else {
+            Self { q: q.normalize() }
+        }
     }
 
     /// From storage order `[qx, qy, qz, qw]` (normalised here).

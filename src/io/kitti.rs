@@ -1,0 +1,196 @@
+//! KITTI odometry reader (Geiger et al., CVPR 2012): rectified grayscale stereo.
+//!
+//! Layout: `calib.txt`, left images in `image_0/` (or `image_l/`), right images with the same
+//! file names in `image_1/` (or `image_r/`), optional `times.txt` (one timestamp in seconds
+//! per frame) and optional `poses.txt` (KITTI poses, `world_from_cam0`, read with
+//! [`Trajectory::read_kitti`]).
+//!
+//! - `calib.txt` rows are row-major 3x4 projection matrices, either labelled (`P0: …`,
+//!   `P1: …`, `Tr: …`) or, as in some snippets, unlabelled (then row `k` is `Pk`). The last
+//!   line may lack a newline. From them: `fx = P0[0][0]`, `fy = P0[1][1]`, `cx = P0[0][2]`,
+//!   `cy = P0[1][2]` and `baseline_m = −P1[0][3] / P1[0][0]`.
+//! - Without `times.txt` frame `k` is at `k ×` [`crate::trajectory::KITTI_FRAME_PERIOD_SECS`]
+//!   (10 Hz).
+//! - The images are already rectified: the delivered rig is `right_from_left = (−b, 0, 0)`.
+
+use super::folder::{list_images, parse_timestamps};
+use super::image_io::image_dimensions;
+use super::sequence::{SequenceDataset, SequenceParts, SourceFrame, SourceGeometry};
+use super::{DatasetError, LoadOptions, dir_name, parse_f64_fields, read_text, require_dir};
+use crate::Trajectory;
+use crate::geometry::Intrinsics;
+use crate::trajectory::KITTI_FRAME_PERIOD_SECS;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// Number of values in a 3x4 projection matrix row of `calib.txt`.
+pub const KITTI_PROJECTION_VALUES: usize = 12;
+/// Folder name pairs (left, right) tried in order.
+pub const KITTI_IMAGE_DIRS: [(&str, &str); 2] = [("image_0", "image_1"), ("image_l", "image_r")];
+
+/// The calibration read from `calib.txt`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct KittiCalibration {
+    /// Intrinsics of the rectified left camera (`P0`).
+    pub intrinsics: Intrinsics,
+    /// Stereo baseline `−P1[0][3] / P1[0][0]`, metres.
+    pub baseline_m: f64,
+}
+
+/// Parses KITTI `calib.txt` (see the module docs).
+pub fn parse_calib(path: &Path) -> Result<KittiCalibration, DatasetError> {
+    let text = read_text(path)?;
+    let mut rows: BTreeMap<String, (usize, Vec<f64>)> = BTreeMap::new();
+    let mut unlabelled = 0usize;
+    for (idx, raw) in text.lines().enumerate() {
+        let line = idx + 1;
+        let content = raw.trim();
+        if content.is_empty() {
+            continue;
+        }
+        let (label, numbers) = match content.split_once(':') {
+            Some((l, rest)) => (l.trim().to_string(), rest),
+            None => {
+                let l = format!("P{unlabelled}");
+                unlabelled += 1;
+                (l, content)
+            }
+        };
+        let v = parse_f64_fields(numbers, path, line)?;
+        if label.starts_with('P') && v.len() != KITTI_PROJECTION_VALUES {
+            return Err(DatasetError::Parse {
+                path: path.to_path_buf(),
+                line,
+                message: format!(
+                    "{label}: expected {KITTI_PROJECTION_VALUES} values (3x4 row-major), found {}",
+                    v.len()
+                ),
+            });
+        }
+        rows.insert(label, (line, v));
+    }
+    let get = |label: &str| {
+        rows.get(label).ok_or_else(|| DatasetError::Calibration {
+            path: path.to_path_buf(),
+            message: format!("no {label} row"),
+        })
+    };
+    let (_, p0) = get("P0")?;
+    let (line1, p1) = get("P1")?;
+    let intrinsics = Intrinsics::new(p0[0], p0[5], p0[2], p0[6]);
+    if !intrinsics.is_valid() {
+        return Err(DatasetError::Calibration {
+            path: path.to_path_buf(),
+            message: format!("P0 gives invalid intrinsics {intrinsics:?}"),
+        });
+    }
+    if p1[0] == 0.0 {
+        return Err(DatasetError::Calibration {
+            path: path.to_path_buf(),
+            message: format!("line {line1}: P1[0][0] is zero"),
+        });
+    }
+    let baseline_m = -p1[3] / p1[0];
+    if baseline_m <= 0.0 {
+        return Err(DatasetError::Calibration {
+            path: path.to_path_buf(),
+            message: format!(
+                "line {line1}: baseline −P1[0][3]/P1[0][0] = {baseline_m} must be positive"
+            ),
+        });
+    }
+    Ok(KittiCalibration {
+        intrinsics,
+        baseline_m,
+    })
+}
+
+fn image_dirs(dir: &Path) -> Result<(PathBuf, Option<PathBuf>), DatasetError> {
+    for (l, r) in KITTI_IMAGE_DIRS {
+        let left = dir.join(l);
+        if left.is_dir() {
+            let right = dir.join(r);
+            return Ok((left, right.is_dir().then_some(right)));
+        }
+    }
+    Err(DatasetError::Missing {
+        path: dir.join(KITTI_IMAGE_DIRS[0].0),
+        what: "left image directory (image_0 or image_l)".into(),
+    })
+}
+
+/// Opens a KITTI odometry sequence folder.
+pub fn open(dir: &Path, options: &LoadOptions) -> Result<SequenceDataset, DatasetError> {
+    require_dir(dir, "KITTI sequence directory")?;
+    let calib = parse_calib(&dir.join("calib.txt"))?;
+    let (left_dir, right_dir) = image_dirs(dir)?;
+    let left = list_images(&left_dir)?;
+    if left.is_empty() {
+        return Err(DatasetError::Missing {
+            path: left_dir,
+            what: "images".into(),
+        });
+    }
+    let times_path = dir.join("times.txt");
+    let stamps = if times_path.is_file() {
+        let s = parse_timestamps(&times_path)?;
+        if s.len() != left.len() {
+            return Err(DatasetError::Association {
+                path: times_path,
+                message: format!("{} timestamps for {} images", s.len(), left.len()),
+            });
+        }
+        Some(s)
+    } else {
+        None
+    };
+    let mut frames = Vec::with_capacity(left.len());
+    for (k, l) in left.iter().enumerate() {
+        let right = match &right_dir {
+            Some(rd) => {
+                let name = l.file_name().unwrap_or_default();
+                let r = rd.join(name);
+                if !r.is_file() {
+                    return Err(DatasetError::Missing {
+                        path: r,
+                        what: "right image matching the left one".into(),
+                    });
+                }
+                Some(r)
+            }
+            None => None,
+        };
+        frames.push(SourceFrame {
+            stamp_secs: stamps
+                .as_ref()
+                .map_or(k as f64 * KITTI_FRAME_PERIOD_SECS, |s| s[k]),
+            left: l.clone(),
+            right,
+            depth: None,
+        });
+    }
+    let poses_path = dir.join("poses.txt");
+    let ground_truth = if poses_path.is_file() {
+        Some(Trajectory::read_kitti(&poses_path, stamps.as_deref())?)
+    } else {
+        None
+    };
+    let size = image_dimensions(&left[0])?;
+    let geometry = if right_dir.is_some() {
+        SourceGeometry::RectifiedStereo {
+            intrinsics: calib.intrinsics,
+            baseline_m: calib.baseline_m,
+        }
+    } else {
+        SourceGeometry::Pinhole(calib.intrinsics)
+    };
+    let parts = SequenceParts {
+        name: format!("kitti:{}", dir_name(dir)),
+        frames,
+        source_size: size,
+        geometry,
+        depth_scale: None,
+        ground_truth,
+    };
+    SequenceDataset::new(parts, options)
+}

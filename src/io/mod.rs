@@ -1,0 +1,451 @@
+//! Dataset input: frames from TUM RGB-D, EuRoC ASL, KITTI odometry and plain image folders,
+//! preprocessing (undistortion, stereo rectification, resize, crop) and PLY point clouds.
+//!
+//! ## What a [`Frame`] carries
+//! Every reader delivers the same [`Frame`]: an RGB image (grayscale sources are replicated to
+//! three channels), the optional rectified right image, the optional metric depth (`0.0` =
+//! invalid) and the [`Intrinsics`] **of the image as delivered**, i.e. after
+//! undistortion / rectification / resize / crop. Pixel centres follow the crate convention (the
+//! centre of the top-left pixel is (0, 0)).
+//!
+//! ## Preprocessing order (see [`LoadOptions`])
+//! 1. undistort (TUM and folders, only with [`LoadOptions::undistort`]) or stereo-rectify
+//!    (EuRoC, always): inverse remap with bilinear sampling, same output size as the source;
+//! 2. resize ([`LoadOptions::resize`]): area average when shrinking, bilinear when enlarging,
+//!    intrinsics through [`Intrinsics::scaled`] with the exact integer size ratio;
+//! 3. crop ([`LoadOptions::crop`]), intrinsics through [`Intrinsics::cropped`];
+//! 4. trim the right/bottom edge to a multiple of [`LoadOptions::crop_to_multiple_of`]
+//!    (DROID-SLAM trims to a multiple of 8).
+//!
+//! Frame selection: source frame `start + k · stride` for `k = 0, 1, …`, at most
+//! [`LoadOptions::max_frames`] frames. Ground truth is never subsampled: it is the whole
+//! trajectory of the delivered (left, rectified) camera, `world_from_cam`, to be associated by
+//! timestamp.
+//!
+//! Frames are loaded lazily by [`Dataset::frame`]; a dataset only keeps file lists,
+//! calibration and remap tables in memory.
+
+pub mod euroc;
+pub mod folder;
+pub mod frame;
+pub mod image_io;
+pub mod kitti;
+pub mod ply;
+pub mod preprocess;
+pub mod sequence;
+pub mod tum;
+
+pub use frame::{DepthMap, Frame, StereoRig};
+pub use preprocess::{Calibration, CropRect, RadTan, Resize};
+pub use sequence::SequenceDataset;
+
+use crate::Trajectory;
+use crate::geometry::Intrinsics;
+use crate::trajectory::TrajectoryError;
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+
+/// Errors reading datasets, images, calibration and point clouds. Each names the file and,
+/// where it applies, the 1-based line number.
+#[derive(Debug, thiserror::Error)]
+pub enum DatasetError {
+    /// A required file or directory does not exist.
+    #[error("{path}: missing {what}")]
+    Missing {
+        /// The missing path.
+        path: PathBuf,
+        /// What was expected there (e.g. "directory", "rgb.txt").
+        what: String,
+    },
+    /// A file could not be read or written.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The underlying error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// An image could not be decoded (unreadable, truncated, unsupported).
+    #[error("{path}: cannot decode image: {source}")]
+    Image {
+        /// The image file.
+        path: PathBuf,
+        /// The decoder's error.
+        #[source]
+        source: image::ImageError,
+    },
+    /// An image has a different size from the one the calibration (or the first frame) implies.
+    #[error("{path}: image is {found_w}x{found_h}, expected {expected_w}x{expected_h}")]
+    ImageSize {
+        /// The image file.
+        path: PathBuf,
+        /// Expected width, pixels.
+        expected_w: u32,
+        /// Expected height, pixels.
+        expected_h: u32,
+        /// Found width, pixels.
+        found_w: u32,
+        /// Found height, pixels.
+        found_h: u32,
+    },
+    /// An image decoded but has the wrong pixel format (e.g. a depth map that is not 16-bit).
+    #[error("{path}: {message}")]
+    ImageFormat {
+        /// The image file.
+        path: PathBuf,
+        /// What was expected and what was found.
+        message: String,
+    },
+    /// A text line could not be parsed.
+    #[error("{path}:{line}: {message}")]
+    Parse {
+        /// The file.
+        path: PathBuf,
+        /// 1-based line number.
+        line: usize,
+        /// What was expected and what was found.
+        message: String,
+    },
+    /// Timestamps are not strictly increasing.
+    #[error("{path}:{line}: timestamp {found} is not after the previous one ({previous})")]
+    NonMonotonic {
+        /// The file.
+        path: PathBuf,
+        /// 1-based line number of the offending timestamp.
+        line: usize,
+        /// The previous timestamp (as written, seconds or nanoseconds).
+        previous: String,
+        /// The offending timestamp.
+        found: String,
+    },
+    /// A number is NaN or infinite.
+    #[error("{path}:{line}: field {field} (`{token}`) is not finite")]
+    NonFinite {
+        /// The file.
+        path: PathBuf,
+        /// 1-based line number.
+        line: usize,
+        /// 1-based field (column) number, or a field name.
+        field: String,
+        /// The token as written.
+        token: String,
+    },
+    /// Calibration is missing or unusable.
+    #[error("{path}: calibration: {message}")]
+    Calibration {
+        /// The calibration file (or dataset directory when none was found).
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+    /// Frames could not be associated (e.g. no depth map near any RGB timestamp).
+    #[error("{path}: association: {message}")]
+    Association {
+        /// The list file whose entries could not be matched.
+        path: PathBuf,
+        /// What failed.
+        message: String,
+    },
+    /// A frame index past the end of the dataset.
+    #[error("{dataset}: frame {index} out of range (dataset has {len} frames)")]
+    FrameIndex {
+        /// Dataset name.
+        dataset: String,
+        /// The requested index.
+        index: usize,
+        /// Number of frames.
+        len: usize,
+    },
+    /// Load options that cannot be applied (e.g. a crop outside the image).
+    #[error("invalid load options: {message}")]
+    Options {
+        /// What is wrong.
+        message: String,
+    },
+    /// An unknown dataset format name.
+    #[error("unknown dataset format `{name}` (expected one of tum, euroc, kitti, folder)")]
+    UnknownFormat {
+        /// The name given.
+        name: String,
+    },
+    /// A ground-truth trajectory file is malformed.
+    #[error(transparent)]
+    Trajectory(#[from] TrajectoryError),
+}
+
+/// The dataset layouts densa reads.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DatasetFormat {
+    /// TUM RGB-D (`rgb.txt`, `depth.txt`, `groundtruth.txt`), see [`tum`].
+    Tum,
+    /// EuRoC ASL stereo (`mav0/cam0`, `mav0/cam1`), see [`euroc`].
+    Euroc,
+    /// KITTI odometry stereo (`calib.txt`, `image_0`/`image_1`), see [`kitti`].
+    Kitti,
+    /// A directory of images plus `calib.txt`, see [`folder`].
+    Folder,
+}
+
+impl FromStr for DatasetFormat {
+    type Err = DatasetError;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "tum" | "tum-rgbd" | "tum_rgbd" => Ok(Self::Tum),
+            "euroc" | "asl" => Ok(Self::Euroc),
+            "kitti" => Ok(Self::Kitti),
+            "folder" | "images" | "dir" => Ok(Self::Folder),
+            _ => Err(DatasetError::UnknownFormat { name: s.into() }),
+        }
+    }
+}
+
+impl std::fmt::Display for DatasetFormat {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::Tum => "tum",
+            Self::Euroc => "euroc",
+            Self::Kitti => "kitti",
+            Self::Folder => "folder",
+        })
+    }
+}
+
+/// Default frame rate for image folders without `timestamps.txt`: frame `k` is at `k / 30` s.
+pub const DEFAULT_FOLDER_FPS: f64 = 30.0;
+
+/// How frames are selected and preprocessed; see the module docs for the order of steps.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LoadOptions {
+    /// Resize after undistortion/rectification. Default: none.
+    pub resize: Option<Resize>,
+    /// Crop after resizing, in pixels of the resized image. Default: none.
+    pub crop: Option<CropRect>,
+    /// Trim the right and bottom edges so both sizes are multiples of this (after the crop).
+    /// Default: none (DROID-SLAM uses 8).
+    pub crop_to_multiple_of: Option<u32>,
+    /// First source frame. Default 0.
+    pub start: usize,
+    /// Take every `stride`-th source frame. Default 1; 0 is an error.
+    pub stride: usize,
+    /// At most this many frames. Default: all.
+    pub max_frames: Option<usize>,
+    /// Undistort TUM / folder images with their radial-tangential coefficients, keeping the
+    /// same pinhole `K`. Default **off**, like DROID-SLAM's TUM setup (which ignores the small
+    /// fr1 distortion). EuRoC is always rectified and KITTI is already rectified.
+    pub undistort: bool,
+    /// Replaces the dataset's calibration (TUM defaults, `calib.txt`). Default: none.
+    pub calibration: Option<Calibration>,
+    /// Load the right image of stereo datasets. Default true.
+    pub load_right: bool,
+    /// Frame rate for folders without `timestamps.txt`. Default [`DEFAULT_FOLDER_FPS`].
+    pub folder_fps: f64,
+}
+
+impl Default for LoadOptions {
+    fn default() -> Self {
+        Self {
+            resize: None,
+            crop: None,
+            crop_to_multiple_of: None,
+            start: 0,
+            stride: 1,
+            max_frames: None,
+            undistort: false,
+            calibration: None,
+            load_right: true,
+            folder_fps: DEFAULT_FOLDER_FPS,
+        }
+    }
+}
+
+impl LoadOptions {
+    /// Checks the options that do not depend on the dataset.
+    pub fn validate(&self) -> Result<(), DatasetError> {
+        let bad = |message: String| Err(DatasetError::Options { message });
+        if self.stride == 0 {
+            return bad("stride must be at least 1".into());
+        }
+        if self.max_frames == Some(0) {
+            return bad("max_frames must be at least 1".into());
+        }
+        if self.crop_to_multiple_of == Some(0) {
+            return bad("crop_to_multiple_of must be at least 1".into());
+        }
+        if !(self.folder_fps.is_finite() && self.folder_fps > 0.0) {
+            return bad(format!(
+                "folder_fps must be positive, got {}",
+                self.folder_fps
+            ));
+        }
+        if let Some(c) = &self.calibration
+            && !c.intrinsics.is_valid()
+        {
+            return bad(format!(
+                "calibration override is invalid: {:?}",
+                c.intrinsics
+            ));
+        }
+        Ok(())
+    }
+
+    /// The source indices selected from `n` source frames.
+    pub fn select(&self, n: usize) -> Vec<usize> {
+        let stride = self.stride.max(1);
+        let picked = (self.start..n).step_by(stride);
+        match self.max_frames {
+            Some(m) => picked.take(m).collect(),
+            None => picked.collect(),
+        }
+    }
+}
+
+/// A sequence of frames with calibration and optional ground truth.
+pub trait Dataset: Send + Sync {
+    /// A short name (directory name and format).
+    fn name(&self) -> &str;
+    /// Number of frames delivered (after stride / max_frames).
+    fn len(&self) -> usize;
+    /// True when there are no frames.
+    fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    /// Intrinsics of the delivered images (left camera for stereo).
+    fn intrinsics(&self) -> Intrinsics;
+    /// Size `(width, height)` of the delivered images.
+    fn image_size(&self) -> (u32, u32);
+    /// The rectified stereo rig, for stereo datasets.
+    fn stereo(&self) -> Option<StereoRig>;
+    /// True when frames carry metric depth.
+    fn has_depth(&self) -> bool;
+    /// Timestamp of frame `i` in seconds, without loading it.
+    fn timestamp_secs(&self, i: usize) -> Result<f64, DatasetError>;
+    /// Loads frame `i` from disk.
+    fn frame(&self, i: usize) -> Result<Frame, DatasetError>;
+    /// Ground truth `world_from_cam` of the delivered (left, rectified) camera, if any.
+    fn ground_truth(&self) -> Option<&Trajectory>;
+}
+
+/// Iterates over the frames of a dataset, loading each on demand.
+pub struct FrameIter<'a> {
+    dataset: &'a dyn Dataset,
+    next: usize,
+}
+
+impl Iterator for FrameIter<'_> {
+    type Item = Result<Frame, DatasetError>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        if self.next >= self.dataset.len() {
+            return None;
+        }
+        let i = self.next;
+        self.next += 1;
+        Some(self.dataset.frame(i))
+    }
+
+    fn size_hint(&self) -> (usize, Option<usize>) {
+        let left = self.dataset.len().saturating_sub(self.next);
+        (left, Some(left))
+    }
+}
+
+impl<'d> dyn Dataset + 'd {
+    /// Iterates over all frames in order.
+    pub fn frames(&self) -> FrameIter<'_> {
+        FrameIter {
+            dataset: self,
+            next: 0,
+        }
+    }
+}
+
+/// Opens a dataset directory in the given format.
+pub fn open_dataset(
+    path: &Path,
+    format: DatasetFormat,
+    options: &LoadOptions,
+) -> Result<Box<dyn Dataset>, DatasetError> {
+    options.validate()?;
+    let ds = match format {
+        DatasetFormat::Tum => tum::open(path, options)?,
+        DatasetFormat::Euroc => euroc::open(path, options)?,
+        DatasetFormat::Kitti => kitti::open(path, options)?,
+        DatasetFormat::Folder => folder::open(path, options)?,
+    };
+    Ok(Box::new(ds))
+}
+
+/// Errors with [`DatasetError::Missing`] unless `path` is a directory.
+pub(crate) fn require_dir(path: &Path, what: &str) -> Result<(), DatasetError> {
+    if path.is_dir() {
+        Ok(())
+    } else {
+        Err(DatasetError::Missing {
+            path: path.to_path_buf(),
+            what: what.into(),
+        })
+    }
+}
+
+/// Reads a whole text file.
+pub(crate) fn read_text(path: &Path) -> Result<String, DatasetError> {
+    if !path.exists() {
+        return Err(DatasetError::Missing {
+            path: path.to_path_buf(),
+            what: "file".into(),
+        });
+    }
+    std::fs::read_to_string(path).map_err(|source| DatasetError::Io {
+        path: path.to_path_buf(),
+        source,
+    })
+}
+
+/// Parses whitespace/comma separated finite numbers of one line; errors name the file, line
+/// and 1-based field.
+pub(crate) fn parse_f64_fields(
+    content: &str,
+    path: &Path,
+    line: usize,
+) -> Result<Vec<f64>, DatasetError> {
+    content
+        .split(|c: char| c.is_whitespace() || c == ',')
+        .filter(|t| !t.is_empty())
+        .enumerate()
+        .map(|(col, tok)| parse_f64_token(tok, path, line, col + 1))
+        .collect()
+}
+
+/// Parses one finite number.
+pub(crate) fn parse_f64_token(
+    tok: &str,
+    path: &Path,
+    line: usize,
+    field: usize,
+) -> Result<f64, DatasetError> {
+    let v: f64 = tok.parse().map_err(|_| DatasetError::Parse {
+        path: path.to_path_buf(),
+        line,
+        message: format!("field {field}: `{tok}` is not a number"),
+    })?;
+    if !v.is_finite() {
+        return Err(DatasetError::NonFinite {
+            path: path.to_path_buf(),
+            line,
+            field: field.to_string(),
+            token: tok.into(),
+        });
+    }
+    Ok(v)
+}
+
+/// The last component of a path, for dataset names.
+pub(crate) fn dir_name(path: &Path) -> String {
+    let canon = path.canonicalize().unwrap_or_else(|_| path.to_path_buf());
+    canon
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| canon.display().to_string())
+}

@@ -1,0 +1,708 @@
+//! Image preprocessing with intrinsics bookkeeping: resize, crop, radial-tangential
+//! undistortion, Bouguet stereo rectification and inverse-map remapping.
+//!
+//! ## Conventions
+//! - Pixel centres are at integer coordinates; pixel `k` covers `[k − ½, k + ½)`.
+//! - **Resize** by `(sx, sy) = (w'/w, h'/h)` (the exact ratio of integer sizes): output pixel
+//!   centre `u'` samples source position `(u' + ½)/sx − ½`, so intrinsics map as
+//!   [`Intrinsics::scaled`]. Shrinking averages the covered source area (box filter with
+//!   fractional edge weights); enlarging interpolates bilinearly. Each axis is treated on its
+//!   own.
+//! - **Depth resize** is nearest-neighbour (the source pixel whose centre is closest to the
+//!   mapped centre), so invalid `0.0` pixels and depth edges never blend into made-up depths
+//!   (DROID-SLAM also resizes depth with nearest interpolation).
+//! - **Radial-tangential** (OpenCV / Kalibr "radtan", coefficients `k1 k2 p1 p2 [k3]`): on
+//!   normalised coordinates `(x, y)`, `r² = x² + y²`,
+//!   `x_d = x (1 + k1 r² + k2 r⁴ + k3 r⁶) + 2 p1 x y + p2 (r² + 2x²)`,
+//!   `y_d = y (1 + k1 r² + k2 r⁴ + k3 r⁶) + p1 (r² + 2y²) + 2 p2 x y`.
+//! - **Remap** by inverse mapping: for each output pixel the table stores the source pixel it
+//!   samples (`NaN` when the ray points behind the camera). RGB uses bilinear sampling;
+//!   depth uses nearest. Samples outside `[−½, w − ½] × [−½, h − ½]` give black / invalid.
+//! - **Stereo rectification** (Bouguet, as OpenCV's `stereoRectify`): with
+//!   `right_from_left = (R, t)`, `om = Log(R)`, `r_r = Exp(−om/2)`, `t' = r_r t`; `w_R`
+//!   rotates `t'` onto the x axis. Then `rect_l_from_left = w_R r_rᵀ`,
+//!   `rect_r_from_right = w_R r_r`, so that `rect_r_from_rect_l = (I, (−b, 0, 0))` with
+//!   `b = |t|`. Both rectified cameras share one pinhole `K` chosen like `alpha = 0`: the
+//!   output image (same size as the source) only contains pixels valid in both sources, the
+//!   focal length is the smallest one achieving that, and the valid region is centred.
+
+use super::{DatasetError, DepthMap};
+use crate::geometry::{Intrinsics, Se3, So3};
+use glam::DVec3;
+use image::RgbImage;
+use rayon::prelude::*;
+
+/// Fixed-point iterations used to invert the radial-tangential distortion.
+pub const UNDISTORT_MAX_ITERS: usize = 100;
+/// Convergence threshold (normalised units) of the undistortion iterations.
+pub const UNDISTORT_TOL: f64 = 1e-12;
+/// Spacing in pixels of the border samples used to find the valid region when rectifying.
+pub const RECTIFY_BORDER_STEP_PX: u32 = 4;
+/// Number of colour channels of RGB images.
+const RGB_CHANNELS: usize = 3;
+
+/// Radial-tangential distortion coefficients (see the module docs). All zero = pinhole.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct RadTan {
+    /// Radial `r²` coefficient.
+    pub k1: f64,
+    /// Radial `r⁴` coefficient.
+    pub k2: f64,
+    /// First tangential coefficient.
+    pub p1: f64,
+    /// Second tangential coefficient.
+    pub p2: f64,
+    /// Radial `r⁶` coefficient.
+    pub k3: f64,
+}
+
+impl RadTan {
+    /// From `[k1, k2, p1, p2]` or `[k1, k2, p1, p2, k3]`; `None` for other lengths.
+    pub fn from_slice(c: &[f64]) -> Option<Self> {
+        match c {
+            [k1, k2, p1, p2] => Some(Self {
+                k1: *k1,
+                k2: *k2,
+                p1: *p1,
+                p2: *p2,
+                k3: 0.0,
+            }),
+            [k1, k2, p1, p2, k3] => Some(Self {
+                k1: *k1,
+                k2: *k2,
+                p1: *p1,
+                p2: *p2,
+                k3: *k3,
+            }),
+            _ => None,
+        }
+    }
+
+    /// True when every coefficient is zero.
+    pub fn is_zero(&self) -> bool {
+        [self.k1, self.k2, self.p1, self.p2, self.k3]
+            .iter()
+            .all(|&c| c == 0.0)
+    }
+
+    /// Distorts normalised coordinates.
+    pub fn distort(&self, x: f64, y: f64) -> (f64, f64) {
+        let r2 = x * x + y * y;
+        let radial = 1.0 + r2 * (self.k1 + r2 * (self.k2 + r2 * self.k3));
+        let dx = 2.0 * self.p1 * x * y + self.p2 * (r2 + 2.0 * x * x);
+        let dy = self.p1 * (r2 + 2.0 * y * y) + 2.0 * self.p2 * x * y;
+        (x * radial + dx, y * radial + dy)
+    }
+
+    /// Inverts [`RadTan::distort`] by fixed-point iteration.
+    pub fn undistort(&self, xd: f64, yd: f64) -> (f64, f64) {
+        let (mut x, mut y) = (xd, yd);
+        for _ in 0..UNDISTORT_MAX_ITERS {
+            let r2 = x * x + y * y;
+            let radial = 1.0 + r2 * (self.k1 + r2 * (self.k2 + r2 * self.k3));
+            let dx = 2.0 * self.p1 * x * y + self.p2 * (r2 + 2.0 * x * x);
+            let dy = self.p1 * (r2 + 2.0 * y * y) + 2.0 * self.p2 * x * y;
+            let nx = (xd - dx) / radial;
+            let ny = (yd - dy) / radial;
+            let step = (nx - x).abs() + (ny - y).abs();
+            x = nx;
+            y = ny;
+            if step < UNDISTORT_TOL {
+                break;
+            }
+        }
+        (x, y)
+    }
+}
+
+/// Pinhole intrinsics plus distortion.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Calibration {
+    /// Pinhole intrinsics, pixels.
+    pub intrinsics: Intrinsics,
+    /// Lens distortion (zero for an undistorted image).
+    pub distortion: RadTan,
+}
+
+impl Calibration {
+    /// A pinhole calibration without distortion.
+    pub fn pinhole(intrinsics: Intrinsics) -> Self {
+        Self {
+            intrinsics,
+            distortion: RadTan::default(),
+        }
+    }
+}
+
+/// A distorted pinhole camera with its image size.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct CameraModel {
+    /// Intrinsics and distortion.
+    pub calibration: Calibration,
+    /// Image width, pixels.
+    pub width: u32,
+    /// Image height, pixels.
+    pub height: u32,
+}
+
+impl CameraModel {
+    /// Projects a camera-frame point through the distortion to a pixel (`None` behind).
+    pub fn project(&self, p: DVec3) -> Option<[f64; 2]> {
+        if p.z <= 0.0 {
+            return None;
+        }
+        let k = &self.calibration.intrinsics;
+        let (xd, yd) = self.calibration.distortion.distort(p.x / p.z, p.y / p.z);
+        Some([k.fx * xd + k.cx, k.fy * yd + k.cy])
+    }
+
+    /// The undistorted ray `(x, y, 1)` through pixel `(u, v)`.
+    pub fn unproject(&self, u: f64, v: f64) -> DVec3 {
+        let k = &self.calibration.intrinsics;
+        let (x, y) = self
+            .calibration
+            .distortion
+            .undistort((u - k.cx) / k.fx, (v - k.cy) / k.fy);
+        DVec3::new(x, y, 1.0)
+    }
+}
+
+/// Target size of a resize.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Resize {
+    /// To exactly this size, pixels.
+    To {
+        /// Width, pixels.
+        width: u32,
+        /// Height, pixels.
+        height: u32,
+    },
+    /// By a factor on both axes; sizes are rounded to the nearest integer.
+    Scale(f64),
+}
+
+impl Resize {
+    /// The output size for a `(w, h)` input.
+    pub fn target(&self, w: u32, h: u32) -> Result<(u32, u32), DatasetError> {
+        let (tw, th) = match *self {
+            Resize::To { width, height } => (width, height),
+            Resize::Scale(s) => {
+                if !(s.is_finite() && s > 0.0) {
+                    return Err(DatasetError::Options {
+                        message: format!("resize scale must be positive, got {s}"),
+                    });
+                }
+                (
+                    (f64::from(w) * s).round() as u32,
+                    (f64::from(h) * s).round() as u32,
+                )
+            }
+        };
+        if tw == 0 || th == 0 {
+            return Err(DatasetError::Options {
+                message: format!("resize of {w}x{h} gives an empty {tw}x{th} image"),
+            });
+        }
+        Ok((tw, th))
+    }
+}
+
+/// A crop rectangle in pixels: columns `x0 .. x0 + width`, rows `y0 .. y0 + height`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct CropRect {
+    /// First column kept.
+    pub x0: u32,
+    /// First row kept.
+    pub y0: u32,
+    /// Width kept.
+    pub width: u32,
+    /// Height kept.
+    pub height: u32,
+}
+
+impl CropRect {
+    /// Errors unless the rectangle is non-empty and inside a `w × h` image.
+    pub fn check(&self, w: u32, h: u32) -> Result<(), DatasetError> {
+        let fits = self.width > 0
+            && self.height > 0
+            && u64::from(self.x0) + u64::from(self.width) <= u64::from(w)
+            && u64::from(self.y0) + u64::from(self.height) <= u64::from(h);
+        if fits {
+            Ok(())
+        } else {
+            Err(DatasetError::Options {
+                message: format!("crop {self:?} does not fit in a {w}x{h} image"),
+            })
+        }
+    }
+}
+
+/// Crops an RGB image (the rectangle must fit, see [`CropRect::check`]).
+pub fn crop_rgb(img: &RgbImage, c: &CropRect) -> RgbImage {
+    image::imageops::crop_imm(img, c.x0, c.y0, c.width, c.height).to_image()
+}
+
+/// Crops a depth map (the rectangle must fit).
+pub fn crop_depth(d: &DepthMap, c: &CropRect) -> DepthMap {
+    let mut data = Vec::with_capacity(c.width as usize * c.height as usize);
+    for y in c.y0..c.y0 + c.height {
+        let row = y as usize * d.width as usize;
+        let a = row + c.x0 as usize;
+        data.extend_from_slice(&d.data[a..a + c.width as usize]);
+    }
+    DepthMap {
+        width: c.width,
+        height: c.height,
+        data,
+    }
+}
+
+/// Per output index, the source taps and weights of a 1-D resample from `n_src` to `n_dst`.
+fn axis_taps(n_src: u32, n_dst: u32) -> Vec<Vec<(usize, f32)>> {
+    let s = f64::from(n_dst) / f64::from(n_src);
+    let last = n_src as usize - 1;
+    (0..n_dst)
+        .map(|i| {
+            if n_dst < n_src {
+                // Area average over the source interval [i/s, (i+1)/s) in edge coordinates.
+                let a = f64::from(i) / s;
+                let b = f64::from(i + 1) / s;
+                let mut taps = Vec::new();
+                let mut k = a.floor() as usize;
+                while (k as f64) < b && k <= last {
+                    let lo = a.max(k as f64);
+                    let hi = b.min(k as f64 + 1.0);
+                    if hi > lo {
+                        taps.push((k, ((hi - lo) * s) as f32));
+                    }
+                    k += 1;
+                }
+                taps
+            } else {
+                // Bilinear at the mapped pixel centre (clamped to the border).
+                let x = ((f64::from(i) + 0.5) / s - 0.5).clamp(0.0, last as f64);
+                let k0 = x.floor() as usize;
+                let k1 = (k0 + 1).min(last);
+                let f = x - k0 as f64;
+                vec![(k0, (1.0 - f) as f32), (k1, f as f32)]
+            }
+        })
+        .collect()
+}
+
+/// Resizes an RGB image: area average when shrinking, bilinear when enlarging (per axis).
+pub fn resize_rgb(img: &RgbImage, width: u32, height: u32) -> RgbImage {
+    let (w, h) = img.dimensions();
+    if (w, h) == (width, height) || w == 0 || h == 0 {
+        return img.clone();
+    }
+    let xt = axis_taps(w, width);
+    let yt = axis_taps(h, height);
+    let src = img.as_raw();
+    let row_len = width as usize * RGB_CHANNELS;
+    // Horizontal pass: h rows of `width` pixels, f32.
+    let mut tmp = vec![0.0f32; h as usize * row_len];
+    tmp.par_chunks_mut(row_len)
+        .enumerate()
+        .for_each(|(y, out)| {
+            let srow = &src[y * w as usize * RGB_CHANNELS..(y + 1) * w as usize * RGB_CHANNELS];
+            for (x, taps) in xt.iter().enumerate() {
+                for c in 0..RGB_CHANNELS {
+                    out[x * RGB_CHANNELS + c] = taps
+                        .iter()
+                        .map(|&(k, wgt)| wgt * f32::from(srow[k * RGB_CHANNELS + c]))
+                        .sum();
+                }
+            }
+        });
+    let mut out = vec![0u8; height as usize * row_len];
+    out.par_chunks_mut(row_len)
+        .enumerate()
+        .for_each(|(y, orow)| {
+            for (i, o) in orow.iter_mut().enumerate() {
+                let v: f32 = yt[y]
+                    .iter()
+                    .map(|&(k, wgt)| wgt * tmp[k * row_len + i])
+                    .sum();
+                *o = v.round().clamp(0.0, 255.0) as u8;
+            }
+        });
+    // The buffer has exactly width * height * 3 bytes.
+    RgbImage::from_raw(width, height, out).unwrap_or_else(|| RgbImage::new(width, height))
+}
+
+/// Nearest source index of output index `i` for a 1-D resample `n_src → n_dst`.
+fn nearest_index(i: u32, n_src: u32, n_dst: u32) -> usize {
+    let s = f64::from(n_dst) / f64::from(n_src);
+    let x = (f64::from(i) + 0.5) / s - 0.5;
+    (x.round().max(0.0) as usize).min(n_src as usize - 1)
+}
+
+/// Resizes a depth map by nearest-neighbour sampling (see the module docs).
+pub fn resize_depth(d: &DepthMap, width: u32, height: u32) -> DepthMap {
+    if (d.width, d.height) == (width, height) || d.width == 0 || d.height == 0 {
+        return d.clone();
+    }
+    let xs: Vec<usize> = (0..width)
+        .map(|x| nearest_index(x, d.width, width))
+        .collect();
+    let mut data = vec![0.0f32; width as usize * height as usize];
+    data.par_chunks_mut(width as usize)
+        .enumerate()
+        .for_each(|(y, row)| {
+            let sy = nearest_index(y as u32, d.height, height);
+            let srow = &d.data[sy * d.width as usize..(sy + 1) * d.width as usize];
+            for (o, &sx) in row.iter_mut().zip(&xs) {
+                *o = srow[sx];
+            }
+        });
+    DepthMap {
+        width,
+        height,
+        data,
+    }
+}
+
+/// For each output pixel, the source pixel it samples (`[NaN, NaN]` for none).
+#[derive(Clone, Debug, PartialEq)]
+pub struct RemapTable {
+    /// Output width, pixels.
+    pub width: u32,
+    /// Output height, pixels.
+    pub height: u32,
+    /// Width of the source image the table samples.
+    pub src_width: u32,
+    /// Height of the source image the table samples.
+    pub src_height: u32,
+    /// Source pixel `[u, v]` per output pixel, row-major.
+    pub src_px: Vec<[f32; 2]>,
+}
+
+impl RemapTable {
+    /// The source pixel sampled by output pixel `(x, y)`.
+    pub fn get(&self, x: u32, y: u32) -> Option<[f32; 2]> {
+        if x < self.width && y < self.height {
+            self.src_px
+                .get(y as usize * self.width as usize + x as usize)
+                .copied()
+        } else {
+            None
+        }
+    }
+
+    /// True when `[u, v]` lies inside the source image (within half a pixel of the centres).
+    pub fn in_source(&self, p: [f32; 2]) -> bool {
+        p[0] >= -0.5
+            && p[1] >= -0.5
+            && p[0] <= self.src_width as f32 - 0.5
+            && p[1] <= self.src_height as f32 - 0.5
+    }
+
+    /// Fraction of output pixels that sample inside the source.
+    pub fn valid_fraction(&self) -> f64 {
+        if self.src_px.is_empty() {
+            return 0.0;
+        }
+        let n = self.src_px.iter().filter(|p| self.in_source(**p)).count();
+        n as f64 / self.src_px.len() as f64
+    }
+}
+
+/// Builds the inverse map from an output pinhole camera `out_k` (size `out_w × out_h`), rotated
+/// by `src_from_out` relative to the source camera, into the distorted source camera.
+pub fn build_remap(
+    src: &CameraModel,
+    src_from_out: So3,
+    out_k: &Intrinsics,
+    out_w: u32,
+    out_h: u32,
+) -> RemapTable {
+    let r = src_from_out.matrix();
+    let mut src_px = vec![[f32::NAN; 2]; out_w as usize * out_h as usize];
+    src_px
+        .par_chunks_mut(out_w.max(1) as usize)
+        .enumerate()
+        .for_each(|(y, row)| {
+            let ny = (y as f64 - out_k.cy) / out_k.fy;
+            for (x, o) in row.iter_mut().enumerate() {
+                let nx = (x as f64 - out_k.cx) / out_k.fx;
+                let ray = r * DVec3::new(nx, ny, 1.0);
+                if let Some(p) = src.project(ray) {
+                    *o = [p[0] as f32, p[1] as f32];
+                }
+            }
+        });
+    RemapTable {
+        width: out_w,
+        height: out_h,
+        src_width: src.width,
+        src_height: src.height,
+        src_px,
+    }
+}
+
+/// The undistortion map of `src` keeping its pinhole `K` and size (DROID-SLAM's
+/// `cv2.undistort(image, K, d)`).
+pub fn undistort_map(src: &CameraModel) -> RemapTable {
+    build_remap(
+        src,
+        So3::IDENTITY,
+        &src.calibration.intrinsics,
+        src.width,
+        src.height,
+    )
+}
+
+/// Remaps an RGB image through `table` with bilinear sampling; outside samples are black.
+pub fn remap_bilinear(img: &RgbImage, table: &RemapTable) -> RgbImage {
+    let (w, h) = img.dimensions();
+    let src = img.as_raw();
+    let row_len = table.width as usize * RGB_CHANNELS;
+    let mut out = vec![0u8; table.height as usize * row_len];
+    if w == 0 || h == 0 {
+        return RgbImage::from_raw(table.width, table.height, out)
+            .unwrap_or_else(|| RgbImage::new(table.width, table.height));
+    }
+    let max_x = (w - 1) as f32;
+    let max_y = (h - 1) as f32;
+    out.par_chunks_mut(row_len.max(1))
+        .enumerate()
+        .for_each(|(y, orow)| {
+            let trow = &table.src_px[y * table.width as usize..(y + 1) * table.width as usize];
+            for (x, p) in trow.iter().enumerate() {
+                let [u, v] = *p;
+                if !(u >= -0.5 && v >= -0.5 && u <= w as f32 - 0.5 && v <= h as f32 - 0.5) {
+                    continue;
+                }
+                let u = u.clamp(0.0, max_x);
+                let v = v.clamp(0.0, max_y);
+                let x0 = u.floor() as usize;
+                let y0 = v.floor() as usize;
+                let x1 = (x0 + 1).min(w as usize - 1);
+                let y1 = (y0 + 1).min(h as usize - 1);
+                let fx = u - x0 as f32;
+                let fy = v - y0 as f32;
+                let at = |xx: usize, yy: usize, c: usize| {
+                    f32::from(src[(yy * w as usize + xx) * RGB_CHANNELS + c])
+                };
+                for c in 0..RGB_CHANNELS {
+                    let top = at(x0, y0, c) * (1.0 - fx) + at(x1, y0, c) * fx;
+                    let bot = at(x0, y1, c) * (1.0 - fx) + at(x1, y1, c) * fx;
+                    let val = top * (1.0 - fy) + bot * fy;
+                    orow[x * RGB_CHANNELS + c] = val.round().clamp(0.0, 255.0) as u8;
+                }
+            }
+        });
+    RgbImage::from_raw(table.width, table.height, out)
+        .unwrap_or_else(|| RgbImage::new(table.width, table.height))
+}
+
+/// Remaps a depth map through `table` with nearest sampling; outside samples are invalid.
+/// Depth values are kept as they are (the depth of the source ray, valid for the
+/// pure-undistortion maps used for RGB-D, which do not rotate the camera).
+pub fn remap_depth_nearest(d: &DepthMap, table: &RemapTable) -> DepthMap {
+    let mut data = vec![0.0f32; table.width as usize * table.height as usize];
+    data.par_chunks_mut(table.width.max(1) as usize)
+        .enumerate()
+        .for_each(|(y, row)| {
+            let trow = &table.src_px[y * table.width as usize..(y + 1) * table.width as usize];
+            for (o, p) in row.iter_mut().zip(trow) {
+                let u = p[0].round();
+                let v = p[1].round();
+                if u >= 0.0 && v >= 0.0 && (u as u32) < d.width && (v as u32) < d.height {
+                    *o = d.data[v as usize * d.width as usize + u as usize];
+                }
+            }
+        });
+    DepthMap {
+        width: table.width,
+        height: table.height,
+        data,
+    }
+}
+
+/// A stereo rectification: rotations, common intrinsics and both remap tables.
+#[derive(Clone, Debug)]
+pub struct StereoRectification {
+    /// `rect_l_from_left`: rotates left-camera coordinates into the rectified left camera.
+    pub rect_l_from_left: So3,
+    /// `rect_r_from_right`: rotates right-camera coordinates into the rectified right camera.
+    pub rect_r_from_right: So3,
+    /// The shared pinhole intrinsics of both rectified images.
+    pub intrinsics: Intrinsics,
+    /// Baseline `|t|`, metres.
+    pub baseline_m: f64,
+    /// Output width (= source width), pixels.
+    pub width: u32,
+    /// Output height (= source height), pixels.
+    pub height: u32,
+    /// Inverse map of the left image.
+    pub left_map: RemapTable,
+    /// Inverse map of the right image.
+    pub right_map: RemapTable,
+}
+
+impl StereoRectification {
+    /// `left_from_rect_l`, to express left-camera poses for the rectified camera:
+    /// `world_from_rect_l = world_from_left · left_from_rect_l`.
+    pub fn left_from_rect_l(&self) -> Se3 {
+        Se3::new(self.rect_l_from_left.inverse(), DVec3::ZERO)
+    }
+}
+
+/// Border pixel centres of a `w × h` image, every [`RECTIFY_BORDER_STEP_PX`] pixels plus corners,
+/// tagged by side (0 left, 1 right, 2 top, 3 bottom).
+fn border_samples(w: u32, h: u32) -> Vec<(usize, f64, f64)> {
+    let (xm, ym) = (f64::from(w - 1), f64::from(h - 1));
+    let mut out = Vec::new();
+    let steps = |n: u32| {
+        let mut v: Vec<f64> = (0..n)
+            .step_by(RECTIFY_BORDER_STEP_PX as usize)
+            .map(f64::from)
+            .collect();
+        v.push(f64::from(n - 1));
+        v
+    };
+    for y in steps(h) {
+        out.push((0, 0.0, y));
+        out.push((1, xm, y));
+    }
+    for x in steps(w) {
+        out.push((2, x, 0.0));
+        out.push((3, x, ym));
+    }
+    out
+}
+
+/// Bouguet stereo rectification (see the module docs). `right_from_left` is the pose of the
+/// left camera in the right camera frame; the right camera must lie along +x of the left one.
+pub fn stereo_rectify(
+    left: &CameraModel,
+    right: &CameraModel,
+    right_from_left: &Se3,
+) -> Result<StereoRectification, String> {
+    if (left.width, left.height) != (right.width, right.height) {
+        return Err(format!(
+            "left image is {}x{} but right image is {}x{}",
+            left.width, left.height, right.width, right.height
+        ));
+    }
+    if left.width < 2 || left.height < 2 {
+        return Err("images must be at least 2x2".into());
+    }
+    let t = right_from_left.translation;
+    let baseline_m = t.length();
+    if !(baseline_m.is_finite() && baseline_m > 0.0) {
+        return Err(format!("baseline {baseline_m} must be positive"));
+    }
+    let om = right_from_left.rotation.log();
+    let r_r = So3::exp(-0.5 * om);
+    let t_half = r_r.act(t);
+    if t_half.x.abs() <= t_half.y.abs() || t_half.x >= 0.0 {
+        return Err(format!(
+            "only horizontal stereo with the right camera at +x is supported \
+             (right_from_left translation after half rotation: {t_half:?})"
+        ));
+    }
+    let target = DVec3::new(-1.0, 0.0, 0.0);
+    let axis = t_half.cross(target);
+    let w_r = if axis.length() > 0.0 {
+        let angle = (t_half.x.abs() / baseline_m).clamp(-1.0, 1.0).acos();
+        So3::exp(axis.normalize() * angle)
+    } else {
+        So3::IDENTITY
+    };
+    let rect_l_from_left = w_r * r_r.inverse();
+    let rect_r_from_right = w_r * r_r;
+
+    // Valid region of both images in rectified normalised coordinates (inner rectangle).
+    let (mut xl, mut xr, mut yt, mut yb) = (f64::MIN, f64::MAX, f64::MIN, f64::MAX);
+    for (cam, rot) in [(left, rect_l_from_left), (right, rect_r_from_right)] {
+        for (side, u, v) in border_samples(cam.width, cam.height) {
+            let p = rot.act(cam.unproject(u, v));
+            if p.z <= 0.0 {
+                return Err("a border ray points behind the rectified camera".into());
+            }
+            let (x, y) = (p.x / p.z, p.y / p.z);
+            match side {
+                0 => xl = xl.max(x),
+                1 => xr = xr.min(x),
+                2 => yt = yt.max(y),
+                _ => yb = yb.min(y),
+            }
+        }
+    }
+    if !(xr > xl && yb > yt) {
+        return Err("the two images have no common valid region after rectification".into());
+    }
+    let (w, h) = (left.width, left.height);
+    let f = (f64::from(w - 1) / (xr - xl)).max(f64::from(h - 1) / (yb - yt));
+    let cx = 0.5 * f64::from(w - 1) - f * 0.5 * (xl + xr);
+    let cy = 0.5 * f64::from(h - 1) - f * 0.5 * (yt + yb);
+    let intrinsics = Intrinsics::new(f, f, cx, cy);
+    let left_map = build_remap(left, rect_l_from_left.inverse(), &intrinsics, w, h);
+    let right_map = build_remap(right, rect_r_from_right.inverse(), &intrinsics, w, h);
+    Ok(StereoRectification {
+        rect_l_from_left,
+        rect_r_from_right,
+        intrinsics,
+        baseline_m,
+        width: w,
+        height: h,
+        left_map,
+        right_map,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn radtan_undistort_inverts_distort() {
+        let d = RadTan {
+            k1: -0.28,
+            k2: 0.074,
+            p1: 2e-4,
+            p2: 2e-5,
+            k3: 0.0,
+        };
+        for &(x, y) in &[(0.0, 0.0), (0.3, -0.2), (-0.7, 0.45), (0.8, 0.5)] {
+            let (xd, yd) = d.distort(x, y);
+            let (xu, yu) = d.undistort(xd, yd);
+            assert!(
+                (xu - x).abs() < 1e-9 && (yu - y).abs() < 1e-9,
+                "{x} {y} -> {xu} {yu}"
+            );
+        }
+    }
+
+    #[test]
+    fn area_resize_halves_exactly() {
+        // 4x2 image with columns 0, 100, 200, 40 -> 2x1 averages 50 and 120.
+        let mut img = RgbImage::new(4, 2);
+        for (x, v) in [0u8, 100, 200, 40].iter().enumerate() {
+            for y in 0..2 {
+                img.put_pixel(x as u32, y, image::Rgb([*v, *v, *v]));
+            }
+        }
+        let out = resize_rgb(&img, 2, 1);
+        assert_eq!(out.get_pixel(0, 0)[0], 50);
+        assert_eq!(out.get_pixel(1, 0)[0], 120);
+    }
+
+    #[test]
+    fn depth_resize_never_blends() {
+        let d = DepthMap {
+            width: 4,
+            height: 1,
+            data: vec![1.0, 0.0, 3.0, 5.0],
+        };
+        let out = resize_depth(&d, 2, 1);
+        assert!(
+            out.data.iter().all(|v| d.data.contains(v)),
+            "{:?}",
+            out.data
+        );
+    }
+}

@@ -1,0 +1,333 @@
+//! The one [`Dataset`] implementation every reader builds: a list of source frames on disk plus
+//! the preprocessing pipeline (undistort or rectify → resize → crop, see [`super`]) fixed at
+//! open time, so that every frame and the reported intrinsics agree.
+
+use super::image_io::{check_size, load_depth_u16, load_rgb};
+use super::preprocess::{
+    Calibration, CropRect, RemapTable, StereoRectification, crop_depth, crop_rgb, remap_bilinear,
+    remap_depth_nearest, resize_depth, resize_rgb,
+};
+use super::{Dataset, DatasetError, DepthMap, Frame, LoadOptions, StereoRig};
+use crate::Trajectory;
+use crate::geometry::Intrinsics;
+use image::RgbImage;
+use std::path::PathBuf;
+
+/// One frame as listed by a reader, before loading.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SourceFrame {
+    /// Timestamp, seconds.
+    pub stamp_secs: f64,
+    /// The (left) image file.
+    pub left: PathBuf,
+    /// The right image file, for stereo.
+    pub right: Option<PathBuf>,
+    /// The depth image file, for RGB-D.
+    pub depth: Option<PathBuf>,
+}
+
+/// How source images are resampled before resizing.
+#[derive(Clone, Debug)]
+pub enum SourceGeometry {
+    /// Use the images as they are with this pinhole calibration (distortion ignored).
+    Pinhole(Intrinsics),
+    /// Undistort with this map; the pinhole `K` is kept.
+    Undistort {
+        /// The pinhole intrinsics of the undistorted image.
+        intrinsics: Intrinsics,
+        /// The undistortion map (RGB and depth).
+        map: RemapTable,
+    },
+    /// Stereo rectification of both images.
+    Rectify(Box<StereoRectification>),
+    /// Already rectified stereo (KITTI) with this baseline.
+    RectifiedStereo {
+        /// The shared intrinsics.
+        intrinsics: Intrinsics,
+        /// Baseline, metres.
+        baseline_m: f64,
+    },
+}
+
+impl SourceGeometry {
+    /// The undistortion map for a calibration when `undistort` is set and the calibration has
+    /// distortion; the pinhole geometry otherwise.
+    pub fn for_monocular(calib: &Calibration, size: (u32, u32), undistort: bool) -> Self {
+        if undistort && !calib.distortion.is_zero() {
+            let cam = super::preprocess::CameraModel {
+                calibration: *calib,
+                width: size.0,
+                height: size.1,
+            };
+            Self::Undistort {
+                intrinsics: calib.intrinsics,
+                map: super::preprocess::undistort_map(&cam),
+            }
+        } else {
+            Self::Pinhole(calib.intrinsics)
+        }
+    }
+
+    fn intrinsics(&self) -> Intrinsics {
+        match self {
+            Self::Pinhole(k) => *k,
+            Self::Undistort { intrinsics, .. } => *intrinsics,
+            Self::Rectify(r) => r.intrinsics,
+            Self::RectifiedStereo { intrinsics, .. } => *intrinsics,
+        }
+    }
+
+    fn stereo(&self) -> Option<StereoRig> {
+        match self {
+            Self::Rectify(r) => Some(StereoRig::rectified(r.baseline_m)),
+            Self::RectifiedStereo { baseline_m, .. } => Some(StereoRig::rectified(*baseline_m)),
+            _ => None,
+        }
+    }
+}
+
+/// What a reader hands to [`SequenceDataset::new`].
+#[derive(Clone, Debug)]
+pub struct SequenceParts {
+    /// Dataset name for messages.
+    pub name: String,
+    /// All source frames in time order (selection is applied by `new`).
+    pub frames: Vec<SourceFrame>,
+    /// Expected size of every source image (and depth map).
+    pub source_size: (u32, u32),
+    /// Resampling of the sources.
+    pub geometry: SourceGeometry,
+    /// Depth PNG scale (`depth_m = value / scale`), for RGB-D.
+    pub depth_scale: Option<f64>,
+    /// Ground truth of the delivered camera.
+    pub ground_truth: Option<Trajectory>,
+}
+
+/// A dataset backed by image files, with a fixed preprocessing pipeline.
+#[derive(Debug)]
+pub struct SequenceDataset {
+    name: String,
+    frames: Vec<SourceFrame>,
+    source_indices: Vec<usize>,
+    source_size: (u32, u32),
+    geometry: SourceGeometry,
+    resize_to: Option<(u32, u32)>,
+    crop: Option<CropRect>,
+    intrinsics: Intrinsics,
+    out_size: (u32, u32),
+    depth_scale: Option<f64>,
+    ground_truth: Option<Trajectory>,
+    load_right: bool,
+}
+
+impl SequenceDataset {
+    /// Applies the frame selection and fixes the output geometry from `options`.
+    pub fn new(parts: SequenceParts, options: &LoadOptions) -> Result<Self, DatasetError> {
+        options.validate()?;
+        let source_indices = options.select(parts.frames.len());
+        if source_indices.is_empty() {
+            return Err(DatasetError::Options {
+                message: format!(
+                    "{}: no frames selected ({} source frames, start {}, stride {})",
+                    parts.name,
+                    parts.frames.len(),
+                    options.start,
+                    options.stride
+                ),
+            });
+        }
+        let frames = source_indices
+            .iter()
+            .map(|&i| parts.frames[i].clone())
+            .collect();
+        let (w0, h0) = parts.source_size;
+        let mut k = parts.geometry.intrinsics();
+        let mut size = (w0, h0);
+        let mut resize_to = None;
+        if let Some(r) = &options.resize {
+            let (w1, h1) = r.target(w0, h0)?;
+            if (w1, h1) != (w0, h0) {
+                k = k.scaled(f64::from(w1) / f64::from(w0), f64::from(h1) / f64::from(h0));
+                resize_to = Some((w1, h1));
+                size = (w1, h1);
+            }
+        }
+        let mut crop = options.crop;
+        if let Some(c) = &crop {
+            c.check(size.0, size.1)?;
+            size = (c.width, c.height);
+        }
+        if let Some(m) = options.crop_to_multiple_of {
+            let (w, h) = (size.0 - size.0 % m, size.1 - size.1 % m);
+            if w == 0 || h == 0 {
+                return Err(DatasetError::Options {
+                    message: format!(
+                        "trimming {}x{} to a multiple of {m} leaves nothing",
+                        size.0, size.1
+                    ),
+                });
+            }
+            if (w, h) != size {
+                let base = crop.unwrap_or(CropRect {
+                    x0: 0,
+                    y0: 0,
+                    width: size.0,
+                    height: size.1,
+                });
+                crop = Some(CropRect {
+                    width: w,
+                    height: h,
+                    ..base
+                });
+                size = (w, h);
+            }
+        }
+        if let Some(c) = &crop {
+            k = k.cropped(f64::from(c.x0), f64::from(c.y0));
+        }
+        Ok(Self {
+            name: parts.name,
+            frames,
+            source_indices,
+            source_size: parts.source_size,
+            geometry: parts.geometry,
+            resize_to,
+            crop,
+            intrinsics: k,
+            out_size: size,
+            depth_scale: parts.depth_scale,
+            ground_truth: parts.ground_truth,
+            load_right: options.load_right,
+        })
+    }
+
+    /// The source index (in the reader's full list) of delivered frame `i`.
+    pub fn source_index(&self, i: usize) -> Option<usize> {
+        self.source_indices.get(i).copied()
+    }
+
+    /// The source files of delivered frame `i`.
+    pub fn source_frame(&self, i: usize) -> Option<&SourceFrame> {
+        self.frames.get(i)
+    }
+
+    /// The stereo rectification, for datasets rectified at load time (EuRoC).
+    pub fn rectification(&self) -> Option<&StereoRectification> {
+        match &self.geometry {
+            SourceGeometry::Rectify(r) => Some(r),
+            _ => None,
+        }
+    }
+
+    /// The expected size of the source images.
+    pub fn source_size(&self) -> (u32, u32) {
+        self.source_size
+    }
+
+    fn finish_rgb(&self, img: RgbImage) -> RgbImage {
+        let img = match self.resize_to {
+            Some((w, h)) => resize_rgb(&img, w, h),
+            None => img,
+        };
+        match &self.crop {
+            Some(c) => crop_rgb(&img, c),
+            None => img,
+        }
+    }
+
+    fn load_image(&self, path: &std::path::Path, right: bool) -> Result<RgbImage, DatasetError> {
+        let img = load_rgb(path)?;
+        check_size(path, img.dimensions(), self.source_size)?;
+        let img = match &self.geometry {
+            SourceGeometry::Undistort { map, .. } => remap_bilinear(&img, map),
+            SourceGeometry::Rectify(r) => {
+                remap_bilinear(&img, if right { &r.right_map } else { &r.left_map })
+            }
+            _ => img,
+        };
+        Ok(self.finish_rgb(img))
+    }
+
+    fn load_depth(&self, path: &std::path::Path, scale: f64) -> Result<DepthMap, DatasetError> {
+        let d = load_depth_u16(path, scale)?;
+        check_size(path, (d.width, d.height), self.source_size)?;
+        let d = match &self.geometry {
+            SourceGeometry::Undistort { map, .. } => remap_depth_nearest(&d, map),
+            _ => d,
+        };
+        let d = match self.resize_to {
+            Some((w, h)) => resize_depth(&d, w, h),
+            None => d,
+        };
+        Ok(match &self.crop {
+            Some(c) => crop_depth(&d, c),
+            None => d,
+        })
+    }
+}
+
+impl Dataset for SequenceDataset {
+    fn name(&self) -> &str {
+        &self.name
+    }
+
+    fn len(&self) -> usize {
+        self.frames.len()
+    }
+
+    fn intrinsics(&self) -> Intrinsics {
+        self.intrinsics
+    }
+
+    fn image_size(&self) -> (u32, u32) {
+        self.out_size
+    }
+
+    fn stereo(&self) -> Option<StereoRig> {
+        self.geometry.stereo()
+    }
+
+    fn has_depth(&self) -> bool {
+        self.depth_scale.is_some() && self.frames.iter().all(|f| f.depth.is_some())
+    }
+
+    fn timestamp_secs(&self, i: usize) -> Result<f64, DatasetError> {
+        self.frames
+            .get(i)
+            .map(|f| f.stamp_secs)
+            .ok_or_else(|| DatasetError::FrameIndex {
+                dataset: self.name.clone(),
+                index: i,
+                len: self.frames.len(),
+            })
+    }
+
+    fn frame(&self, i: usize) -> Result<Frame, DatasetError> {
+        let src = self.frames.get(i).ok_or_else(|| DatasetError::FrameIndex {
+            dataset: self.name.clone(),
+            index: i,
+            len: self.frames.len(),
+        })?;
+        let image = self.load_image(&src.left, false)?;
+        let right = match (&src.right, self.load_right) {
+            (Some(p), true) => Some(self.load_image(p, true)?),
+            _ => None,
+        };
+        let depth_m = match (&src.depth, self.depth_scale) {
+            (Some(p), Some(scale)) => Some(self.load_depth(p, scale)?),
+            _ => None,
+        };
+        Ok(Frame {
+            index: i,
+            tstamp_secs: src.stamp_secs,
+            image,
+            right,
+            intrinsics: self.intrinsics,
+            depth_m,
+        })
+    }
+
+    fn ground_truth(&self) -> Option<&Trajectory> {
+        self.ground_truth.as_ref()
+    }
+}
