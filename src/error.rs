@@ -3,6 +3,9 @@
 /// Any error densa's library returns.
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
+    /// Trajectory evaluation.
+    #[error(transparent)]
+    Eval(#[from] crate::eval::EvalError),
     /// Reading datasets, images, calibration or point clouds.
     #[error(transparent)]
     Dataset(#[from] crate::io::DatasetError),

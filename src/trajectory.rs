@@ -250,7 +250,11 @@ fn parse_numbers(content: &str, path: &Path, line: usize) -> Result<Vec<f64>, Tr
         .enumerate()
         .map(|(col, tok)| {
             let v: f64 = tok.parse().map_err(|_| {
-                parse_error(path, line, format!("field {}: `{tok}` is not a number", col + 1))
+                parse_error(
+                    path,
+                    line,
+                    format!("field {}: `{tok}` is not a number", col + 1),
+                )
             })?;
             if !v.is_finite() {
                 return Err(parse_error(

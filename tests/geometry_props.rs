@@ -12,7 +12,10 @@ use std::f64::consts::PI;
 const TOL: f64 = 1e-9;
 
 fn rot_close(a: &So3, b: &So3, tol: f64) -> bool {
-    (a.matrix() - b.matrix()).to_cols_array().iter().all(|v| v.abs() < tol)
+    (a.matrix() - b.matrix())
+        .to_cols_array()
+        .iter()
+        .all(|v| v.abs() < tol)
 }
 
 fn se3_close(a: &Se3, b: &Se3, tol: f64) -> bool {
@@ -34,16 +37,13 @@ fn rot_tangent() -> impl Strategy<Value = DVec3> {
         0.0..PI,
         (PI - 1e-3)..(PI - 1e-9),
     ];
-    (
-        -1.0..1.0f64,
-        -1.0..1.0f64,
-        -1.0..1.0f64,
-        angle,
-    )
-        .prop_filter_map("axis too short", |(x, y, z, a)| {
+    (-1.0..1.0f64, -1.0..1.0f64, -1.0..1.0f64, angle).prop_filter_map(
+        "axis too short",
+        |(x, y, z, a)| {
             let v = DVec3::new(x, y, z);
             (v.length() > 0.1).then(|| v.normalize() * a)
-        })
+        },
+    )
 }
 
 fn vec3(range: f64) -> impl Strategy<Value = DVec3> {
@@ -64,7 +64,11 @@ fn sim3() -> impl Strategy<Value = Sim3> {
 }
 
 fn sim3_tangent() -> impl Strategy<Value = Vec7> {
-    (vec3(2.0), rot_tangent(), prop_oneof![Just(0.0), -1e-8..1e-8, -1.5..1.5f64])
+    (
+        vec3(2.0),
+        rot_tangent(),
+        prop_oneof![Just(0.0), -1e-8..1e-8, -1.5..1.5f64],
+    )
         .prop_map(|(t, r, s)| [t.x, t.y, t.z, r.x, r.y, r.z, s])
 }
 
@@ -217,7 +221,12 @@ fn quaternion_storage_order_is_xyzw() {
 /// Exactly π: log picks an angle of π about the right axis (up to sign).
 #[test]
 fn so3_log_at_pi() {
-    for axis in [DVec3::X, DVec3::Y, DVec3::Z, DVec3::new(1.0, 1.0, 0.0).normalize()] {
+    for axis in [
+        DVec3::X,
+        DVec3::Y,
+        DVec3::Z,
+        DVec3::new(1.0, 1.0, 0.0).normalize(),
+    ] {
         let r = So3::exp(axis * PI);
         let phi = r.log();
         assert!((phi.length() - PI).abs() < 1e-12);

@@ -10,7 +10,9 @@ const STEP: f64 = 1e-6;
 const TOL: f64 = 1e-6;
 
 fn mat3_rows(m: DMat3) -> Vec<Vec<f64>> {
-    (0..3).map(|r| (0..3).map(|c| m.col(c)[r]).collect()).collect()
+    (0..3)
+        .map(|r| (0..3).map(|c| m.col(c)[r]).collect())
+        .collect()
 }
 
 fn camera() -> Intrinsics {
@@ -36,14 +38,23 @@ fn proj_jacobian() {
             let uv = k.proj(DVec3::new(x[0], x[1], x[2]), None);
             vec![uv.x, uv.y]
         };
-        assert_jacobians!(f, [p.x, p.y, p.z], j.iter().map(|r| r.to_vec()).collect(), step = STEP, tol = TOL);
+        assert_jacobians!(
+            f,
+            [p.x, p.y, p.z],
+            j.iter().map(|r| r.to_vec()).collect(),
+            step = STEP,
+            tol = TOL
+        );
     }
 }
 
 #[test]
 fn proj_inverts_backproject() {
     let k = camera();
-    for (uv, d) in [(DVec2::new(10.0, 20.0), 0.5), (DVec2::new(600.0, 400.0), 2.0)] {
+    for (uv, d) in [
+        (DVec2::new(10.0, 20.0), 0.5),
+        (DVec2::new(600.0, 400.0), 2.0),
+    ] {
         let p = k.backproject(uv, d, None, None);
         assert!((k.proj(p, None) - uv).length() < 1e-9);
         assert!((p.z - 1.0 / d).abs() < 1e-12);
@@ -57,12 +68,22 @@ fn proj_inverts_backproject() {
 #[test]
 fn backproject_jacobians() {
     let k = camera();
-    for (uv, d) in [(DVec2::new(10.0, 20.0), 0.5), (DVec2::new(600.5, 401.25), 2.0), (DVec2::new(318.6, 255.3), 0.1)] {
+    for (uv, d) in [
+        (DVec2::new(10.0, 20.0), 0.5),
+        (DVec2::new(600.5, 401.25), 2.0),
+        (DVec2::new(318.6, 255.3), 0.1),
+    ] {
         let mut j_uv = [[0.0; 2]; 3];
         let mut j_d = DVec3::ZERO;
         k.backproject(uv, d, Some(&mut j_uv), Some(&mut j_d));
-        let f = |x: &[f64]| k.backproject(DVec2::new(x[0], x[1]), x[2], None, None).to_array().to_vec();
-        let analytic: Vec<Vec<f64>> = (0..3).map(|r| vec![j_uv[r][0], j_uv[r][1], j_d[r]]).collect();
+        let f = |x: &[f64]| {
+            k.backproject(DVec2::new(x[0], x[1]), x[2], None, None)
+                .to_array()
+                .to_vec()
+        };
+        let analytic: Vec<Vec<f64>> = (0..3)
+            .map(|r| vec![j_uv[r][0], j_uv[r][1], j_d[r]])
+            .collect();
         assert_jacobians!(f, [uv.x, uv.y, d], analytic, step = STEP, tol = TOL);
     }
 }
@@ -87,10 +108,27 @@ fn so3_left_jacobian() {
     for &angle in &common::EDGE_ANGLES[..6] {
         let phi = common::random_unit(&mut rng) * angle.min(3.0);
         let base_inv = So3::exp(phi).inverse();
-        let f = |x: &[f64]| (So3::exp(DVec3::new(x[0], x[1], x[2])) * base_inv).log().to_array().to_vec();
-        assert_jacobians!(f, [phi.x, phi.y, phi.z], mat3_rows(left_jacobian(phi)), step = STEP, tol = TOL);
+        let f = |x: &[f64]| {
+            (So3::exp(DVec3::new(x[0], x[1], x[2])) * base_inv)
+                .log()
+                .to_array()
+                .to_vec()
+        };
+        assert_jacobians!(
+            f,
+            [phi.x, phi.y, phi.z],
+            mat3_rows(left_jacobian(phi)),
+            step = STEP,
+            tol = TOL
+        );
         let prod = left_jacobian(phi) * left_jacobian_inv(phi);
-        assert!((prod - DMat3::IDENTITY).to_cols_array().iter().all(|v| v.abs() < 1e-9), "{prod}");
+        assert!(
+            (prod - DMat3::IDENTITY)
+                .to_cols_array()
+                .iter()
+                .all(|v| v.abs() < 1e-9),
+            "{prod}"
+        );
     }
 }
 
@@ -106,10 +144,20 @@ fn se3_action_jacobian() {
                 let q = pose.act_homogeneous(ph);
                 let f = |x: &[f64]| {
                     let xi = [x[0], x[1], x[2], x[3], x[4], x[5]];
-                    pose.retract(&xi).act_homogeneous(ph).truncate().to_array().to_vec()
+                    pose.retract(&xi)
+                        .act_homogeneous(ph)
+                        .truncate()
+                        .to_array()
+                        .to_vec()
                 };
                 let j = Se3::dx_exp_act_at_0(q);
-                assert_jacobians!(f, [0.0; 6], j.iter().map(|r| r.to_vec()).collect(), step = STEP, tol = TOL);
+                assert_jacobians!(
+                    f,
+                    [0.0; 6],
+                    j.iter().map(|r| r.to_vec()).collect(),
+                    step = STEP,
+                    tol = TOL
+                );
             }
         }
     }
@@ -129,7 +177,11 @@ fn reprojection_chain_jacobian() {
     k.proj_homogeneous(q, Some(&mut jp));
     let ja = Se3::dx_exp_act_at_0(q);
     let analytic: Vec<Vec<f64>> = (0..2)
-        .map(|r| (0..6).map(|c| (0..3).map(|m| jp[r][m] * ja[m][c]).sum()).collect())
+        .map(|r| {
+            (0..6)
+                .map(|c| (0..3).map(|m| jp[r][m] * ja[m][c]).sum())
+                .collect()
+        })
         .collect();
     let f = |x: &[f64]| {
         let xi = [x[0], x[1], x[2], x[3], x[4], x[5]];
@@ -148,14 +200,33 @@ fn sim3_w_matrix_branches() {
     for &angle in &[0.0, 1e-7, 1e-3, 0.5, 3.0] {
         let phi = common::random_unit(&mut rng) * angle;
         let w0 = w_matrix(phi, 0.0);
-        assert!((w0 - left_jacobian(phi)).to_cols_array().iter().all(|v| v.abs() < 1e-9));
+        assert!(
+            (w0 - left_jacobian(phi))
+                .to_cols_array()
+                .iter()
+                .all(|v| v.abs() < 1e-9)
+        );
         let w_small = w_matrix(phi, 2e-6);
-        assert!((w_small - w0).to_cols_array().iter().all(|v| v.abs() < 1e-5));
+        assert!(
+            (w_small - w0)
+                .to_cols_array()
+                .iter()
+                .all(|v| v.abs() < 1e-5)
+        );
         // d/dτ of the translation of Exp([τ; φ; σ]) is W.
         let sigma = 0.3;
         let f = |x: &[f64]| {
-            Sim3::exp(&[x[0], x[1], x[2], phi.x, phi.y, phi.z, sigma]).translation.to_array().to_vec()
+            Sim3::exp(&[x[0], x[1], x[2], phi.x, phi.y, phi.z, sigma])
+                .translation
+                .to_array()
+                .to_vec()
         };
-        assert_jacobians!(f, [0.1, -0.2, 0.3], mat3_rows(w_matrix(phi, sigma)), step = STEP, tol = TOL);
+        assert_jacobians!(
+            f,
+            [0.1, -0.2, 0.3],
+            mat3_rows(w_matrix(phi, sigma)),
+            step = STEP,
+            tol = TOL
+        );
     }
 }

@@ -6,8 +6,8 @@
 //! - Adjoint (7x7, row-major): `[[s R, t^ R, −t], [0, R, 0], [0, 0, 1]]`, so that
 //!   `T · Exp(ξ) · T⁻¹ = Exp(Ad_T ξ)`.
 
-use super::so3::{SMALL_ANGLE, So3, hat};
 use super::Se3;
+use super::so3::{SMALL_ANGLE, So3, hat};
 use glam::{DMat3, DVec3};
 use std::ops::Mul;
 

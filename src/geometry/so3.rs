@@ -149,7 +149,9 @@ impl So3 {
 
     /// The inverse rotation.
     pub fn inverse(&self) -> Self {
-        Self { q: self.q.conjugate() }
+        Self {
+            q: self.q.conjugate(),
+        }
     }
 
     /// Rotates a point.

@@ -77,17 +77,23 @@ fn candidate_capi_dirs() -> Vec<PathBuf> {
     if let Some(h) = &home {
         roots.push(h.join(".local/lib"));
         if let Ok(entries) = std::fs::read_dir(h.join(".pyenv/versions")) {
-            let mut versions: Vec<PathBuf> = entries.flatten().map(|e| e.path().join("lib")).collect();
+            let mut versions: Vec<PathBuf> =
+                entries.flatten().map(|e| e.path().join("lib")).collect();
             versions.sort();
             roots.extend(versions);
         }
     }
     for root in roots {
-        let Ok(entries) = std::fs::read_dir(&root) else { continue };
+        let Ok(entries) = std::fs::read_dir(&root) else {
+            continue;
+        };
         let mut pys: Vec<PathBuf> = entries
             .flatten()
             .map(|e| e.path())
-            .filter(|p| p.file_name().is_some_and(|n| n.to_string_lossy().starts_with("python3")))
+            .filter(|p| {
+                p.file_name()
+                    .is_some_and(|n| n.to_string_lossy().starts_with("python3"))
+            })
             .collect();
         pys.sort();
         for py in pys {
@@ -104,7 +110,10 @@ fn library_in(dir: &Path) -> Option<PathBuf> {
         .ok()?
         .flatten()
         .map(|e| e.path())
-        .filter(|p| p.file_name().is_some_and(|n| n.to_string_lossy().starts_with(LIB_PREFIX)))
+        .filter(|p| {
+            p.file_name()
+                .is_some_and(|n| n.to_string_lossy().starts_with(LIB_PREFIX))
+        })
         .collect();
     libs.sort();
     // Prefer the most specific name (libonnxruntime.so.1.31.1 over libonnxruntime.so).
@@ -150,7 +159,9 @@ pub fn init() -> Result<(PathBuf, String), NetError> {
         Ok((path.clone(), version_from_build_info(ort::info(), &path)))
     });
     loaded.clone().map_err(|message| NetError::RuntimeLoad {
-        path: std::env::var_os(ORT_DYLIB_ENV).map(PathBuf::from).unwrap_or_default(),
+        path: std::env::var_os(ORT_DYLIB_ENV)
+            .map(PathBuf::from)
+            .unwrap_or_default(),
         message,
     })
 }
@@ -158,12 +169,18 @@ pub fn init() -> Result<(PathBuf, String), NetError> {
 /// The version from ORT's build string (`git-branch=rel-1.31.1`), else from the file name.
 fn version_from_build_info(info: &str, path: &Path) -> String {
     if let Some(rest) = info.split("rel-").nth(1) {
-        let v: String = rest.chars().take_while(|c| c.is_ascii_digit() || *c == '.').collect();
+        let v: String = rest
+            .chars()
+            .take_while(|c| c.is_ascii_digit() || *c == '.')
+            .collect();
         if !v.is_empty() {
             return v;
         }
     }
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
     name.strip_prefix(LIB_PREFIX)
         .map(|s| s.trim_start_matches('.').to_string())
         .filter(|s| !s.is_empty())

@@ -54,11 +54,7 @@ pub fn edge_poses(rng: &mut ChaCha8Rng) -> Vec<Se3> {
 }
 
 /// Central-difference Jacobian of `f: R^n → R^m` at `x` (row-major `m × n`).
-pub fn numeric_jacobian(
-    f: impl Fn(&[f64]) -> Vec<f64>,
-    x: &[f64],
-    step: f64,
-) -> Vec<Vec<f64>> {
+pub fn numeric_jacobian(f: impl Fn(&[f64]) -> Vec<f64>, x: &[f64], step: f64) -> Vec<Vec<f64>> {
     let m = f(x).len();
     let mut jac = vec![vec![0.0; x.len()]; m];
     for k in 0..x.len() {
@@ -111,7 +107,10 @@ pub fn data_root(test: &str) -> Option<PathBuf> {
     if root.is_dir() {
         Some(root)
     } else {
-        println!("skipping {test}: dataset root {} not found (set DENSA_DATA)", root.display());
+        println!(
+            "skipping {test}: dataset root {} not found (set DENSA_DATA)",
+            root.display()
+        );
         None
     }
 }
