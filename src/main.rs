@@ -1,1 +1,431 @@
-fn main() {}
+//! The `densa` command line: `demo | run | eval | bench | info`.
+//!
+//! `anyhow` lives here only; the library returns typed errors.
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use densa::Trajectory;
+use densa::eval::{Alignment, EvalOptions};
+use densa::gpu::{BackendRequest, GpuOptions};
+use densa::io::ply::{PointCloud, write_ply};
+use densa::sim::{SimConfig, SimPath, SimScene};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::path::PathBuf;
+use std::time::Instant;
+use tracing_subscriber::EnvFilter;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "densa",
+    version,
+    about = "Dense, differentiable visual SLAM (DROID-SLAM style) on any GPU through wgpu, or on the CPU",
+    long_about = "densa estimates a camera trajectory, dense depth and a point cloud from a \
+                  monocular, stereo or RGB-D sequence.\n\n\
+                  Start with `densa demo` (a built-in synthetic scene, no files needed), check your \
+                  machine with `densa info`, and score a trajectory against ground truth with \
+                  `densa eval GT EST`.\n\n\
+                  Logging: -v / -vv, or RUST_LOG=densa=debug."
+)]
+struct Cli {
+    /// Compute backend: `auto` uses a GPU when one works and the CPU otherwise.
+    #[arg(long, global = true, default_value = "auto", value_parser = parse_backend)]
+    backend: BackendRequest,
+    /// Pick the GPU adapter whose name contains this text (also: env DENSA_ADAPTER).
+    #[arg(long, global = true)]
+    adapter: Option<String>,
+    /// More log output (-v: info, -vv: debug, -vvv: trace).
+    #[arg(short, long, global = true, action = clap::ArgAction::Count)]
+    verbose: u8,
+    /// Only errors; no progress bars.
+    #[arg(short, long, global = true)]
+    quiet: bool,
+    #[command(subcommand)]
+    command: Command,
+}
+
+fn parse_backend(s: &str) -> std::result::Result<BackendRequest, String> {
+    s.parse().map_err(|e| format!("{e}"))
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Render the built-in synthetic scene and write its outputs (no files needed).
+    Demo(DemoArgs),
+    /// Run SLAM on a dataset folder (TUM RGB-D, EuRoC, KITTI or an image folder).
+    Run(RunArgs),
+    /// Score an estimated trajectory against ground truth (ATE, rotation error, RPE), as evo does.
+    Eval(EvalArgs),
+    /// Benchmarks of the compute kernels (corr, ba, net).
+    Bench(BenchArgs),
+    /// Show GPU adapters, their limits and features, and whether ONNX Runtime was found.
+    Info(InfoArgs),
+}
+
+#[derive(Args, Debug)]
+struct DemoArgs {
+    /// Output folder.
+    #[arg(long, default_value = "out/demo")]
+    out: PathBuf,
+    /// Number of frames.
+    #[arg(long, default_value_t = 100)]
+    frames: usize,
+    /// Image width in pixels.
+    #[arg(long, default_value_t = 320)]
+    width: u32,
+    /// Image height in pixels.
+    #[arg(long, default_value_t = 240)]
+    height: u32,
+    /// Texture seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Camera path.
+    #[arg(long, value_enum, default_value_t = DemoPath::Handheld)]
+    path: DemoPath,
+    /// Keep every n-th pixel (in x and y) of every n-th frame in the point cloud.
+    #[arg(long, default_value_t = 4)]
+    ply_stride: usize,
+    /// Also write each frame's RGB (and right image) as PNG under OUT/images.
+    #[arg(long)]
+    save_images: bool,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum DemoPath {
+    /// Hand-held wander with smooth 6-DoF motion.
+    Handheld,
+    /// An arc around the centre object.
+    Orbit,
+    /// A camera that does not move.
+    Static,
+}
+
+#[derive(Args, Debug)]
+struct RunArgs {
+    /// Dataset folder.
+    dir: PathBuf,
+    /// Dataset layout.
+    #[arg(long, default_value = "tum")]
+    format: String,
+    /// Sensor mode: mono, stereo, rgbd or prior.
+    #[arg(long, default_value = "rgbd")]
+    mode: String,
+    /// Output folder.
+    #[arg(long, default_value = "out/run")]
+    out: PathBuf,
+}
+
+#[derive(Args, Debug)]
+struct EvalArgs {
+    /// Ground-truth trajectory (TUM format: `t tx ty tz qx qy qz qw`, world_from_cam).
+    gt: PathBuf,
+    /// Estimated trajectory (TUM format).
+    est: PathBuf,
+    /// Alignment of the estimate to the ground truth before ATE: se3, sim3 (monocular) or none.
+    #[arg(long, default_value = "se3")]
+    align: String,
+    /// Largest timestamp difference for a match, seconds (evo's default).
+    #[arg(long, default_value_t = 0.01)]
+    max_diff: f64,
+    /// Frame delta of the RPE.
+    #[arg(long, default_value_t = 1)]
+    delta: usize,
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args, Debug)]
+struct BenchArgs {
+    /// What to benchmark: corr, ba or net.
+    what: String,
+    /// Print JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args, Debug)]
+struct InfoArgs {
+    /// Print JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+fn init_logging(verbose: u8, quiet: bool) {
+    let default = match (quiet, verbose) {
+        (true, _) => "error",
+        (false, 0) => "warn",
+        (false, 1) => "densa=info,warn",
+        (false, 2) => "densa=debug,info",
+        _ => "trace",
+    };
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new(default));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .init();
+}
+
+fn progress(len: u64, quiet: bool, what: &str) -> ProgressBar {
+    if quiet {
+        return ProgressBar::hidden();
+    }
+    let bar = ProgressBar::new(len);
+    let style =
+        ProgressStyle::with_template("{msg:>10} [{bar:30}] {pos}/{len} ({per_sec}, eta {eta})")
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> ");
+    bar.set_style(style);
+    bar.set_message(what.to_string());
+    bar
+}
+
+fn main() {
+    let cli = Cli::parse();
+    init_logging(cli.verbose, cli.quiet);
+    if let Err(e) = dispatch(&cli) {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn dispatch(cli: &Cli) -> Result<()> {
+    let gpu_options = GpuOptions {
+        adapter: cli.adapter.clone(),
+        ..GpuOptions::default()
+    };
+    match &cli.command {
+        Command::Demo(a) => demo(a, cli.quiet),
+        Command::Run(a) => run(a),
+        Command::Eval(a) => eval(a),
+        Command::Bench(a) => bench(a),
+        Command::Info(a) => info(a, &gpu_options, cli.backend),
+    }
+}
+
+fn demo(a: &DemoArgs, quiet: bool) -> Result<()> {
+    let config = SimConfig {
+        width: a.width,
+        height: a.height,
+        frames: a.frames,
+        path: match a.path {
+            DemoPath::Handheld => SimPath::Handheld,
+            DemoPath::Orbit => SimPath::Orbit,
+            DemoPath::Static => SimPath::Static,
+        },
+        seed: a.seed,
+        ..SimConfig::default()
+    };
+    if a.ply_stride == 0 {
+        bail!("--ply-stride must be at least 1");
+    }
+    let scene = SimScene::new(&config).context("invalid demo scene")?;
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    if a.save_images {
+        std::fs::create_dir_all(a.out.join("images"))?;
+    }
+    let started = Instant::now();
+    let bar = progress(scene.len() as u64, quiet, "render");
+    let mut cloud = PointCloud::default();
+    for i in 0..scene.len() {
+        let want_points = i % a.ply_stride == 0;
+        let frame = scene
+            .render_with(
+                i,
+                densa::sim::RenderOptions {
+                    right: a.save_images,
+                },
+            )
+            .with_context(|| format!("rendering frame {i}"))?;
+        if want_points {
+            let (points, colors) = scene.points_from_depth(&frame, a.ply_stride)?;
+            cloud
+                .points
+                .extend(points.iter().map(|p| p.as_vec3().to_array()));
+            cloud.colors.extend(colors);
+        }
+        if a.save_images {
+            let dir = a.out.join("images");
+            densa::io::image_io::save_rgb(&dir.join(format!("{i:06}_left.png")), &frame.rgb)?;
+            if let Some(right) = &frame.right_rgb {
+                densa::io::image_io::save_rgb(&dir.join(format!("{i:06}_right.png")), right)?;
+            }
+        }
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let render_secs = started.elapsed().as_secs_f64();
+    let gt = scene.ground_truth();
+    gt.write_tum(&a.out.join("groundtruth.tum"))?;
+    write_ply(&a.out.join("points_gt.ply"), &cloud)?;
+    let k = scene.intrinsics();
+    let summary = serde_json::json!({
+        "scene": "sim",
+        "frames": scene.len(),
+        "width": a.width,
+        "height": a.height,
+        "intrinsics": [k.fx, k.fy, k.cx, k.cy],
+        "baseline_m": config.baseline_m,
+        "render_wall_s": render_secs,
+        "points": cloud.points.len(),
+        "outputs": ["groundtruth.tum", "points_gt.ply"],
+        "slam": "not built yet: the SLAM system arrives with issue 5",
+    });
+    densa::fsutil::write_atomic(&a.out.join("summary.json"), |w| {
+        serde_json::to_writer_pretty(&mut *w, &summary).map_err(std::io::Error::other)?;
+        writeln!(w)
+    })?;
+    println!(
+        "densa demo: rendered {} frames of {}x{} in {:.2} s ({:.1} frames/s)",
+        scene.len(),
+        a.width,
+        a.height,
+        render_secs,
+        scene.len() as f64 / render_secs.max(1e-9)
+    );
+    println!(
+        "  {}  ground-truth trajectory (TUM)",
+        a.out.join("groundtruth.tum").display()
+    );
+    println!(
+        "  {}  {} points from the true depth",
+        a.out.join("points_gt.ply").display(),
+        cloud.points.len()
+    );
+    println!("  {}", a.out.join("summary.json").display());
+    println!(
+        "  SLAM on this sequence arrives with the system (issue 5); no trajectory is estimated yet."
+    );
+    Ok(())
+}
+
+fn run(a: &RunArgs) -> Result<()> {
+    let format: densa::io::DatasetFormat = a
+        .format
+        .parse()
+        .with_context(|| format!("--format {}", a.format))?;
+    let dataset = densa::io::open_dataset(&a.dir, format, &densa::io::LoadOptions::default())
+        .with_context(|| format!("opening {}", a.dir.display()))?;
+    let k = dataset.intrinsics();
+    println!(
+        "{}: {} frames, intrinsics fx={:.3} fy={:.3} cx={:.3} cy={:.3}, stereo: {}, depth: {}, ground truth: {}",
+        dataset.name(),
+        dataset.len(),
+        k.fx,
+        k.fy,
+        k.cx,
+        k.cy,
+        dataset
+            .stereo()
+            .map(|s| format!("baseline {:.4} m", s.baseline_m))
+            .unwrap_or_else(|| "no".into()),
+        if dataset.has_depth() { "yes" } else { "no" },
+        if dataset.ground_truth().is_some() {
+            "yes"
+        } else {
+            "no"
+        },
+    );
+    bail!(
+        "`densa run --mode {}` is not built yet: the SLAM system arrives with issue 5 \
+         (the dataset above opened and was checked; nothing was written to {})",
+        a.mode,
+        a.out.display()
+    )
+}
+
+fn eval(a: &EvalArgs) -> Result<()> {
+    let alignment: Alignment = a
+        .align
+        .parse()
+        .with_context(|| format!("--align {}", a.align))?;
+    let gt = Trajectory::read_tum(&a.gt)?;
+    let est = Trajectory::read_tum(&a.est)?;
+    let options = EvalOptions {
+        alignment,
+        max_diff_secs: a.max_diff,
+        rpe_delta_frames: a.delta,
+        ..EvalOptions::default()
+    };
+    let report = densa::eval::evaluate(&gt, &est, &options)?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        println!("{}", report.to_table());
+    }
+    Ok(())
+}
+
+fn bench(a: &BenchArgs) -> Result<()> {
+    match a.what.as_str() {
+        "corr" | "ba" | "net" => bail!(
+            "`densa bench {}` is not built yet (corr: issue 3, ba: issue 4, net: issue 6)",
+            a.what
+        ),
+        other => bail!("unknown benchmark `{other}`: expected corr, ba or net"),
+    }
+}
+
+fn info(a: &InfoArgs, gpu_options: &GpuOptions, backend: BackendRequest) -> Result<()> {
+    let adapters = densa::gpu::list_adapters();
+    let ort = densa::net::runtime::status();
+    let resolved = match densa::gpu::resolve_backend(backend, gpu_options) {
+        Ok(r) => match r.gpu() {
+            Some(ctx) => format!("gpu: {}", ctx.report().short()),
+            None => "cpu".to_string(),
+        },
+        Err(e) => format!("unavailable: {e}"),
+    };
+    if a.json {
+        let v = serde_json::json!({
+            "densa_version": env!("CARGO_PKG_VERSION"),
+            "backend_request": backend.as_str(),
+            "backend": resolved,
+            "adapters": adapters,
+            "onnxruntime": ort,
+            "cpu_threads": rayon::current_num_threads(),
+        });
+        println!("{}", serde_json::to_string_pretty(&v)?);
+        return Ok(());
+    }
+    println!("densa {}", env!("CARGO_PKG_VERSION"));
+    println!("backend (--backend {}): {resolved}", backend.as_str());
+    println!("CPU threads: {}", rayon::current_num_threads());
+    if adapters.is_empty() {
+        println!(
+            "GPU adapters: none found (install a Vulkan driver, e.g. mesa-vulkan-drivers for lavapipe)"
+        );
+    }
+    for (i, ad) in adapters.iter().enumerate() {
+        println!("GPU adapter {i}: {}", ad.short());
+        println!("  driver: {} {}", ad.driver, ad.driver_info);
+        println!(
+            "  limits: storage binding {} MiB, buffer {} MiB, workgroup storage {} KiB, invocations/workgroup {}, workgroup size {}x{}x{}, workgroups/dim {}, storage buffers/stage {}",
+            ad.max_storage_buffer_binding_size >> 20,
+            ad.max_buffer_size >> 20,
+            ad.max_compute_workgroup_storage_size >> 10,
+            ad.max_compute_invocations_per_workgroup,
+            ad.max_compute_workgroup_size_x,
+            ad.max_compute_workgroup_size_y,
+            ad.max_compute_workgroup_size_z,
+            ad.max_compute_workgroups_per_dimension,
+            ad.max_storage_buffers_per_shader_stage,
+        );
+        if let (Some(lo), Some(hi)) = (ad.subgroup_min_size, ad.subgroup_max_size) {
+            println!("  subgroups: {lo}..{hi}");
+        }
+        println!("  features: {}", ad.features.join(", "));
+    }
+    match (&ort.version, &ort.path) {
+        (Some(v), Some(p)) => println!(
+            "ONNX Runtime: {v} at {} (ort needs API >= 1.{})",
+            p.display(),
+            ort.required_api_minor
+        ),
+        _ => println!(
+            "ONNX Runtime: not available ({})",
+            ort.error.as_deref().unwrap_or("unknown reason")
+        ),
+    }
+    Ok(())
+}
