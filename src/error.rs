@@ -3,6 +3,9 @@
 /// Any error densa's library returns.
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
+    /// Synthetic scene generation.
+    #[error(transparent)]
+    Sim(#[from] crate::sim::SimError),
     /// Trajectory evaluation.
     #[error(transparent)]
     Eval(#[from] crate::eval::EvalError),
