@@ -18,7 +18,7 @@ pub const ORT_DYLIB_ENV: &str = "ORT_DYLIB_PATH";
 const LIB_PREFIX: &str = "libonnxruntime.so";
 
 /// Errors finding or loading ONNX Runtime, or running a network.
-#[derive(Debug, thiserror::Error)]
+#[derive(Clone, Debug, thiserror::Error)]
 pub enum NetError {
     /// No library was found.
     #[error(
@@ -146,24 +146,24 @@ pub fn locate() -> Result<PathBuf, NetError> {
     })
 }
 
-static LOADED: OnceLock<Result<(PathBuf, String), String>> = OnceLock::new();
+static LOADED: OnceLock<Result<(PathBuf, String), NetError>> = OnceLock::new();
 
 /// Loads ONNX Runtime once per process; returns the library path and its version string.
 pub fn init() -> Result<(PathBuf, String), NetError> {
-    let loaded = LOADED.get_or_init(|| {
-        let path = locate().map_err(|e| e.to_string())?;
-        let path = path.canonicalize().unwrap_or(path);
-        // Loading the library is all this does; sessions build their environment later.
-        let builder = ort::init_from(&path).map_err(|e| format!("{}: {e}", path.display()))?;
-        drop(builder);
-        Ok((path.clone(), version_from_build_info(ort::info(), &path)))
-    });
-    loaded.clone().map_err(|message| NetError::RuntimeLoad {
-        path: std::env::var_os(ORT_DYLIB_ENV)
-            .map(PathBuf::from)
-            .unwrap_or_default(),
-        message,
-    })
+    LOADED
+        .get_or_init(|| {
+            let path = locate()?;
+            let path = path.canonicalize().unwrap_or(path);
+            // Loading the library is all this does; sessions build their environment later.
+            let builder = ort::init_from(&path).map_err(|e| NetError::RuntimeLoad {
+                path: path.clone(),
+                message: e.to_string(),
+            })?;
+            drop(builder);
+            let version = version_from_build_info(ort::info(), &path);
+            Ok((path, version))
+        })
+        .clone()
 }
 
 /// The version from ORT's build string (`git-branch=rel-1.31.1`), else from the file name.

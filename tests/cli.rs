@@ -1,0 +1,172 @@
+//! The `densa` binary as a new user runs it: demo, eval (against evo's numbers), info, and
+//! clear errors for what is missing or not built yet.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn densa(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_densa"))
+        .args(args)
+        .env("RUST_LOG", "error")
+        .output()
+        .expect("running the densa binary")
+}
+
+fn fixtures() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/evo")
+}
+
+#[test]
+fn eval_json_matches_evo_sim3_case() {
+    let cases: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(fixtures().join("cases.json")).unwrap())
+            .unwrap();
+    let case = &cases["cases"][0];
+    let gt = fixtures().join(case["gt"].as_str().unwrap());
+    let est = fixtures().join(case["est"].as_str().unwrap());
+    let run = case["runs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|r| r["name"] == "ape_trans_sim3")
+        .expect("the fixture has a Sim3 APE run");
+    let out = densa(&[
+        "eval",
+        gt.to_str().unwrap(),
+        est.to_str().unwrap(),
+        "--align",
+        "sim3",
+        "--json",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    for stat in ["rmse", "mean", "median", "std", "min", "max"] {
+        let ours = report["ate"][stat].as_f64().unwrap();
+        let evo = run["stats"][stat].as_f64().unwrap();
+        assert!(
+            (ours - evo).abs() < 1e-6,
+            "{stat}: densa {ours} vs evo {evo}"
+        );
+    }
+    assert!(report["rotation_rmse_deg"].as_f64().is_some());
+}
+
+#[test]
+fn eval_reports_a_missing_file_by_name() {
+    let out = densa(&["eval", "/nonexistent/gt.tum", "/nonexistent/est.tum"]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("/nonexistent/gt.tum"), "{err}");
+}
+
+#[test]
+fn eval_rejects_an_unknown_alignment() {
+    let gt = fixtures().join("tum_rgb_sim3_gt.txt");
+    let out = densa(&[
+        "eval",
+        gt.to_str().unwrap(),
+        gt.to_str().unwrap(),
+        "--align",
+        "affine",
+    ]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("affine"));
+}
+
+#[test]
+fn demo_writes_ground_truth_points_and_summary() {
+    let dir = tempfile::tempdir().unwrap();
+    let out_dir = dir.path().join("demo");
+    let out = densa(&[
+        "demo",
+        "--frames",
+        "4",
+        "--width",
+        "64",
+        "--height",
+        "48",
+        "--ply-stride",
+        "2",
+        "-q",
+        "--out",
+        out_dir.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let gt = densa::Trajectory::read_tum(&out_dir.join("groundtruth.tum")).unwrap();
+    assert_eq!(gt.len(), 4);
+    let cloud = densa::io::ply::read_ply(&out_dir.join("points_gt.ply")).unwrap();
+    // Frames 0 and 2, every 2nd pixel in x and y, all with valid depth inside the room.
+    assert_eq!(cloud.points.len(), 2 * 32 * 24);
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out_dir.join("summary.json")).unwrap())
+            .unwrap();
+    assert_eq!(summary["frames"], 4);
+    assert_eq!(summary["points"], cloud.points.len());
+}
+
+#[test]
+fn run_reports_a_missing_dataset_by_name() {
+    let out = densa(&["run", "/nonexistent/seq", "--format", "tum"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/seq"));
+}
+
+#[test]
+fn info_json_lists_adapters_and_onnxruntime() {
+    let out = densa(&["info", "--json", "--backend", "cpu"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["backend"], "cpu");
+    assert!(v["adapters"].is_array());
+    let ort = &v["onnxruntime"];
+    // Either a version or the reason it is missing, never neither.
+    assert!(
+        ort["version"].is_string() || ort["error"].is_string(),
+        "{ort}"
+    );
+    if std::env::var_os("DENSA_REQUIRE_GPU").is_some_and(|v| v == "1") {
+        assert!(
+            !v["adapters"].as_array().unwrap().is_empty(),
+            "DENSA_REQUIRE_GPU=1 but `densa info` lists no adapter"
+        );
+    }
+}
+
+#[test]
+fn unknown_backend_is_rejected() {
+    let out = densa(&["info", "--backend", "tpu"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("tpu"));
+}
+
+#[test]
+fn missing_onnxruntime_is_a_clear_status_not_a_panic() {
+    let out = Command::new(env!("CARGO_BIN_EXE_densa"))
+        .args(["info", "--json", "--backend", "cpu"])
+        .env("ORT_DYLIB_PATH", "/nonexistent/libonnxruntime.so")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let err = v["onnxruntime"]["error"]
+        .as_str()
+        .expect("an error is reported");
+    assert!(err.contains("/nonexistent/libonnxruntime.so"), "{err}");
+    assert!(v["onnxruntime"]["version"].is_null());
+}
