@@ -3,6 +3,27 @@
 /// Any error densa's library returns.
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
+    /// Configuration loading and validation.
+    #[error(transparent)]
+    Config(#[from] crate::config::ConfigError),
+    /// The weight-free descriptor.
+    #[error(transparent)]
+    Features(#[from] crate::features::FeatureError),
+    /// The frame graph.
+    #[error(transparent)]
+    Graph(#[from] crate::graph::GraphError),
+    /// The keyframe buffer.
+    #[error(transparent)]
+    Video(#[from] crate::video::VideoError),
+    /// The trajectory filler.
+    #[error(transparent)]
+    Filler(#[from] crate::traj_filler::FillerError),
+    /// The SLAM system.
+    #[error(transparent)]
+    Slam(#[from] crate::slam::SlamError),
+    /// An update operator.
+    #[error(transparent)]
+    Update(#[from] crate::update::UpdateError),
     /// Synthetic scene generation.
     #[error(transparent)]
     Sim(#[from] crate::sim::SimError),

@@ -1,0 +1,834 @@
+//! Tests of the SLAM-system building blocks that do not need correlation or BA: the
+//! weight-free descriptor (`features`), the configuration (`config`), the factor graph
+//! (`graph`), the keyframe buffer (`video`) and the trajectory filler (`traj_filler`).
+
+use densa::config::{ConfigError, InputResize, Preset, SlamConfig};
+use densa::features::{FeatureConfig, FeatureExtractor, FeatureMap, correlation};
+use densa::geometry::{Intrinsics, Se3};
+use densa::graph::{FactorGraph, ProximityParams};
+use densa::sim::{SimConfig, SimFrame, SimScene};
+use densa::traj_filler::{
+    FillSource, FillerError, FrameStamp, KeyframePose, MeasuredPose, fill_trajectory,
+};
+use densa::video::{Keyframe, KeyframeBuffer, KeyframeShape, VideoError};
+use glam::DVec3;
+use image::RgbImage;
+
+// ---------------------------------------------------------------------------------------------
+// features
+// ---------------------------------------------------------------------------------------------
+
+/// Window half-size of the match search, cells (7x7 window).
+const SEARCH_HALF_CELLS: i64 = 3;
+/// Frames between the two views of the matching test.
+const VIEW_GAP_FRAMES: usize = 3;
+/// Half-size of the luma window for the texture test, pixels.
+const TEXTURE_HALF_PX: i64 = 8;
+/// Luma standard deviation (in `[0, 1]`) above which a cell counts as textured.
+const TEXTURE_MIN_STD: f64 = 0.03;
+/// Relative depth agreement for visibility (occlusion) and depth-edge checks.
+const DEPTH_REL_TOL: f64 = 0.03;
+
+fn luma(img: &RgbImage, x: i64, y: i64) -> f64 {
+    let x = x.clamp(0, img.width() as i64 - 1) as u32;
+    let y = y.clamp(0, img.height() as i64 - 1) as u32;
+    let p = img.get_pixel(x, y);
+    (0.299 * p[0] as f64 + 0.587 * p[1] as f64 + 0.114 * p[2] as f64) / 255.0
+}
+
+fn local_std(img: &RgbImage, cx: i64, cy: i64) -> f64 {
+    let (mut s, mut s2, mut n) = (0.0, 0.0, 0.0);
+    for y in cy - TEXTURE_HALF_PX..cy + TEXTURE_HALF_PX {
+        for x in cx - TEXTURE_HALF_PX..cx + TEXTURE_HALF_PX {
+            let v = luma(img, x, y);
+            s += v;
+            s2 += v * v;
+            n += 1.0;
+        }
+    }
+    (s2 / n - (s / n) * (s / n)).max(0.0).sqrt()
+}
+
+/// Matching statistics of cells of frame `a` against frame `b` with the true geometry.
+#[derive(Debug, Default)]
+struct MatchStats {
+    /// Textured, visible cells with a full search window.
+    tested: usize,
+    /// Bilinear lookup (DROID's correlation lookup): offset (0, 0) is the argmax of 7x7.
+    lookup_ok: usize,
+    /// Integer cells: the argmax cell is within one cell (Chebyshev) of the projection.
+    nearest_ok: usize,
+    /// Mean correlation of the true (bilinear) match.
+    mean_true_corr: f64,
+    /// Mean best correlation among the other lookup offsets.
+    mean_best_other: f64,
+}
+
+fn match_stats(
+    scene: &SimScene,
+    fa: &SimFrame,
+    fb: &SimFrame,
+    ma: &FeatureMap,
+    mb: &FeatureMap,
+    stride: u32,
+) -> MatchStats {
+    let k = scene.intrinsics();
+    let s = stride as f64;
+    let half = (s - 1.0) / 2.0;
+    let b_from_a = fb.world_from_cam.inverse() * fa.world_from_cam;
+    let mut st = MatchStats::default();
+    let mut buf = vec![0.0f32; mb.dim];
+    for y in 0..ma.height {
+        for x in 0..ma.width {
+            let (u, v) = (x as f64 * s + half, y as f64 * s + half);
+            // Depth at the cell centre: the four central pixels must agree (no depth edge).
+            let (u0, v0) = (u.floor() as u32, v.floor() as u32);
+            let ds: Vec<f64> = [(0, 0), (1, 0), (0, 1), (1, 1)]
+                .iter()
+                .filter_map(|(dx, dy)| fa.depth.get(u0 + dx, v0 + dy))
+                .map(|d| d as f64)
+                .collect();
+            if ds.len() != 4 || ds.iter().any(|d| *d <= 0.0) {
+                continue;
+            }
+            let z = ds.iter().sum::<f64>() / 4.0;
+            if ds.iter().any(|d| (d - z).abs() > DEPTH_REL_TOL * z) {
+                continue;
+            }
+            if local_std(&fa.rgb, u.round() as i64, v.round() as i64) < TEXTURE_MIN_STD {
+                continue;
+            }
+            let p_a = DVec3::new((u - k.cx) / k.fx * z, (v - k.cy) / k.fy * z, z);
+            let p_b = b_from_a.act(p_a);
+            if p_b.z <= 0.0 {
+                continue;
+            }
+            let uv = k.proj(p_b, None);
+            let Some(db) = fb
+                .depth
+                .get(uv.x.round().max(0.0) as u32, uv.y.round().max(0.0) as u32)
+            else {
+                continue;
+            };
+            if ((db as f64) - p_b.z).abs() > DEPTH_REL_TOL * p_b.z {
+                continue; // occluded in b
+            }
+            let (gx, gy) = ((uv.x - half) / s, (uv.y - half) / s);
+            let r = SEARCH_HALF_CELLS as f64;
+            if gx < r + 1.0
+                || gy < r + 1.0
+                || gx > (mb.width - 1) as f64 - r - 1.0
+                || gy > (mb.height - 1) as f64 - r - 1.0
+            {
+                continue;
+            }
+            let fa_cell = ma.cell(x, y).unwrap();
+            st.tested += 1;
+            // Bilinear lookup window.
+            let mut best = (f32::MIN, 0, 0);
+            let mut true_corr = 0.0;
+            let mut best_other = f32::MIN;
+            for dy in -SEARCH_HALF_CELLS..=SEARCH_HALF_CELLS {
+                for dx in -SEARCH_HALF_CELLS..=SEARCH_HALF_CELLS {
+                    assert!(mb.sample_bilinear(gx + dx as f64, gy + dy as f64, &mut buf));
+                    let c = correlation(fa_cell, &buf);
+                    if c > best.0 {
+                        best = (c, dx, dy);
+                    }
+                    if dx == 0 && dy == 0 {
+                        true_corr = c;
+                    } else {
+                        best_other = best_other.max(c);
+                    }
+                }
+            }
+            if best.1 == 0 && best.2 == 0 {
+                st.lookup_ok += 1;
+            }
+            st.mean_true_corr += true_corr as f64;
+            st.mean_best_other += best_other as f64;
+            // Integer window around the nearest cell.
+            let (nx, ny) = (gx.round() as i64, gy.round() as i64);
+            let mut best_cell = (f32::MIN, 0i64, 0i64);
+            for cy in ny - SEARCH_HALF_CELLS..=ny + SEARCH_HALF_CELLS {
+                for cx in nx - SEARCH_HALF_CELLS..=nx + SEARCH_HALF_CELLS {
+                    let c = correlation(fa_cell, mb.cell(cx as usize, cy as usize).unwrap());
+                    if c > best_cell.0 {
+                        best_cell = (c, cx, cy);
+                    }
+                }
+            }
+            if (best_cell.1 as f64 - gx).abs() < 1.0 && (best_cell.2 as f64 - gy).abs() < 1.0 {
+                st.nearest_ok += 1;
+            }
+        }
+    }
+    if st.tested > 0 {
+        st.mean_true_corr /= st.tested as f64;
+        st.mean_best_other /= st.tested as f64;
+    }
+    st
+}
+
+fn sim_scene() -> SimScene {
+    SimScene::new(&SimConfig::default()).unwrap()
+}
+
+fn check_matching(config: &FeatureConfig, frames: &[usize], min_rate: f64) {
+    let scene = sim_scene();
+    let fx = FeatureExtractor::new(config).unwrap();
+    let (mut tested, mut lookup_ok, mut nearest_ok) = (0, 0, 0);
+    for &a in frames {
+        let fa = scene.render(a).unwrap();
+        let fb = scene.render(a + VIEW_GAP_FRAMES).unwrap();
+        let ma = fx.extract_rgb(&fa.rgb).unwrap();
+        let mb = fx.extract_rgb(&fb.rgb).unwrap();
+        let st = match_stats(&scene, &fa, &fb, &ma, &mb, config.stride);
+        println!(
+            "stride {} dim {} frames {a}->{}: {st:?} lookup {:.3} nearest {:.3}",
+            config.stride,
+            config.dim,
+            a + VIEW_GAP_FRAMES,
+            st.lookup_ok as f64 / st.tested.max(1) as f64,
+            st.nearest_ok as f64 / st.tested.max(1) as f64
+        );
+        tested += st.tested;
+        lookup_ok += st.lookup_ok;
+        nearest_ok += st.nearest_ok;
+    }
+    assert!(tested > 100, "too few textured visible cells: {tested}");
+    let lookup_rate = lookup_ok as f64 / tested as f64;
+    let nearest_rate = nearest_ok as f64 / tested as f64;
+    assert!(
+        lookup_rate > min_rate,
+        "bilinear lookup argmax rate {lookup_rate:.3} <= {min_rate}"
+    );
+    assert!(
+        nearest_rate > min_rate,
+        "nearest-cell argmax rate {nearest_rate:.3} <= {min_rate}"
+    );
+}
+
+/// Required fraction of textured cells whose true match is the argmax of a 7x7 window.
+const MIN_MATCH_RATE: f64 = 0.7;
+
+#[test]
+fn features_true_match_is_argmax_on_sim_frames() {
+    check_matching(&FeatureConfig::default(), &[0, 40], MIN_MATCH_RATE);
+}
+
+#[test]
+fn features_dim64_and_stride4_also_match() {
+    let d64 = FeatureConfig {
+        dim: 64,
+        ..FeatureConfig::default()
+    };
+    check_matching(&d64, &[20], MIN_MATCH_RATE);
+    let s4 = FeatureConfig {
+        stride: 4,
+        ..FeatureConfig::default()
+    };
+    check_matching(&s4, &[20], MIN_MATCH_RATE);
+}
+
+#[test]
+fn features_are_unit_norm_deterministic_and_exposure_invariant() {
+    let scene = sim_scene();
+    let frame = scene.render(10).unwrap();
+    let fx = FeatureExtractor::new(&FeatureConfig::default()).unwrap();
+    let t0 = std::time::Instant::now();
+    let m = fx.extract_rgb(&frame.rgb).unwrap();
+    println!(
+        "descriptor time per {}x{} frame (this build profile): {:.1} ms",
+        frame.rgb.width(),
+        frame.rgb.height(),
+        t0.elapsed().as_secs_f64() * 1e3
+    );
+    assert_eq!((m.width, m.height, m.dim), (40, 30, 128));
+    for c in m.data.chunks(m.dim) {
+        let n: f32 = c.iter().map(|v| v * v).sum::<f32>().sqrt();
+        assert!((n - 1.0).abs() < 1e-4, "norm {n}");
+    }
+    assert_eq!(m, fx.extract_rgb(&frame.rgb).unwrap(), "not deterministic");
+
+    let mut dark = frame.rgb.clone();
+    for p in dark.pixels_mut() {
+        for c in p.0.iter_mut() {
+            *c = (0.7 * *c as f32 + 20.0).round().clamp(0.0, 255.0) as u8;
+        }
+    }
+    let md = fx.extract_rgb(&dark).unwrap();
+    let (mut sum, mut min, mut n) = (0.0f64, f32::MAX, 0usize);
+    for y in 0..m.height {
+        for x in 0..m.width {
+            let s = (frame.rgb.width() / m.width as u32) as i64;
+            let (cx, cy) = (x as i64 * s + s / 2, y as i64 * s + s / 2);
+            if local_std(&frame.rgb, cx, cy) < TEXTURE_MIN_STD {
+                continue;
+            }
+            let c = correlation(m.cell(x, y).unwrap(), md.cell(x, y).unwrap());
+            sum += c as f64;
+            min = min.min(c);
+            n += 1;
+        }
+    }
+    let mean = sum / n as f64;
+    println!("exposure 0.7x+20: mean cosine {mean:.4}, min {min:.4} over {n} textured cells");
+    assert!(n > 100);
+    assert!(mean > 0.99, "mean cosine {mean}");
+    assert!(min > 0.95, "min cosine {min}");
+}
+
+#[test]
+fn features_reject_bad_config_and_image() {
+    for bad in [
+        FeatureConfig {
+            stride: 6,
+            ..FeatureConfig::default()
+        },
+        FeatureConfig {
+            dim: 66,
+            ..FeatureConfig::default()
+        },
+        FeatureConfig {
+            contrast_floor: 0.0,
+            ..FeatureConfig::default()
+        },
+    ] {
+        let e = FeatureExtractor::new(&bad).unwrap_err().to_string();
+        assert!(e.contains("FeatureConfig."), "{e}");
+    }
+    let fx = FeatureExtractor::new(&FeatureConfig::default()).unwrap();
+    assert!(fx.extract_luma(4, 4, &[0.0; 16]).is_err());
+    assert!(fx.extract_luma(16, 16, &[0.0; 10]).is_err());
+}
+
+// ---------------------------------------------------------------------------------------------
+// config
+// ---------------------------------------------------------------------------------------------
+
+#[test]
+fn config_presets_validate_and_differ_where_droid_scripts_differ() {
+    for p in [Preset::Droid, Preset::Tum, Preset::Euroc, Preset::Kitti] {
+        p.config()
+            .validate()
+            .unwrap_or_else(|e| panic!("{p:?}: {e}"));
+    }
+    let (demo, tum, euroc) = (
+        SlamConfig::default(),
+        SlamConfig::tum(),
+        SlamConfig::euroc(),
+    );
+    assert_eq!(demo.frontend.thresh_px, 16.0);
+    assert_eq!(tum.frontend.thresh_px, 12.0);
+    assert_eq!(euroc.frontend.window, 20);
+    assert_eq!(demo.backend.nms, 3);
+    assert_eq!(euroc.backend.nms, 2);
+    assert_eq!(tum.input.stride, 2);
+    // TUM: 640x480 -> 352x256 -> crop 320x240.
+    let lo = tum.input.load_options(640, 480);
+    assert_eq!(
+        lo.resize,
+        Some(densa::io::Resize::To {
+            width: 352,
+            height: 256
+        })
+    );
+    assert_eq!(lo.crop.map(|c| (c.width, c.height)), Some((320, 240)));
+    // demo.py's area rule on a KITTI frame: about 384*512 pixels, aspect kept.
+    let (w, h) = SlamConfig::kitti().input.resize.target(1241, 376).unwrap();
+    assert!(
+        (w * h) as f64 > 0.98 * 196608.0 && w * h <= 196608,
+        "{w}x{h}"
+    );
+    assert!(((w as f64 / h as f64) - 1241.0 / 376.0).abs() < 0.02);
+    // Round trip through TOML.
+    let text = euroc.to_toml_string().unwrap();
+    assert_eq!(
+        SlamConfig::from_toml_str(&text, Preset::Droid).unwrap(),
+        euroc
+    );
+}
+
+#[test]
+fn config_toml_overlay_changes_only_given_fields() {
+    let text = "[frontend]\nthresh_px = 14.5\n[input]\nstride = 3\nresize = { exact = { width = 320, height = 240 } }\n";
+    let c = SlamConfig::from_toml_str(text, Preset::Tum).unwrap();
+    let mut expected = SlamConfig::tum();
+    expected.frontend.thresh_px = 14.5;
+    expected.input.stride = 3;
+    expected.input.resize = InputResize::Exact {
+        width: 320,
+        height: 240,
+    };
+    assert_eq!(c, expected);
+    // From a file, on another preset.
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("densa.toml");
+    std::fs::write(&path, "[backend]\nnms = 5\n").unwrap();
+    let c = SlamConfig::from_toml_file(&path, Preset::Euroc).unwrap();
+    let mut expected = SlamConfig::euroc();
+    expected.backend.nms = 5;
+    assert_eq!(c, expected);
+}
+
+#[test]
+fn config_unknown_key_names_key_and_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("bad.toml");
+    std::fs::write(&path, "[frontend]\nthresh_px = 1.0\nthreshold = 2.0\n").unwrap();
+    let e = SlamConfig::from_toml_file(&path, Preset::Droid).unwrap_err();
+    match &e {
+        ConfigError::UnknownKey { file, key } => {
+            assert_eq!(key, "frontend.threshold");
+            assert!(file.ends_with("bad.toml"));
+        }
+        other => panic!("expected UnknownKey, got {other}"),
+    }
+    let e = SlamConfig::from_toml_str("[nope]\na = 1\n", Preset::Droid).unwrap_err();
+    assert!(e.to_string().contains("`nope`"), "{e}");
+    // Wrong type: a parse error with the line.
+    let e = SlamConfig::from_toml_str("[frontend]\nwindow = \"big\"\n", Preset::Droid).unwrap_err();
+    assert!(matches!(e, ConfigError::Parse { .. }), "{e}");
+    assert!(e.to_string().contains("line 2"), "{e}");
+    assert!(SlamConfig::from_toml_file(&dir.path().join("missing.toml"), Preset::Droid).is_err());
+}
+
+#[test]
+fn config_invalid_values_name_the_field() {
+    let cases = [
+        ("[graph]\nbeta = 1.5\n", "graph.beta"),
+        ("[frontend]\nwarmup = 1\n", "frontend.warmup"),
+        (
+            "[features]\nstride = 4\n[input]\ncrop_to_multiple_of = 6\n",
+            "input.crop_to_multiple_of",
+        ),
+        ("[features]\ndim = 30\n", "features.dim"),
+        ("[video]\nbuffer = 2\n", "video.buffer"),
+        ("[ba]\nlm = -1.0\n", "ba.lm"),
+    ];
+    for (text, field) in cases {
+        let e = SlamConfig::from_toml_str(text, Preset::Droid).unwrap_err();
+        match &e {
+            ConfigError::Invalid { field: f, .. } => assert_eq!(f, field, "{text}"),
+            other => panic!("{text}: expected Invalid, got {other}"),
+        }
+    }
+    assert!(Preset::from_name("tum").is_ok());
+    assert!(Preset::from_name("tumm").is_err());
+}
+
+// ---------------------------------------------------------------------------------------------
+// graph
+// ---------------------------------------------------------------------------------------------
+
+fn pairs<P>(g: &FactorGraph<P>) -> Vec<(usize, usize)> {
+    g.edges().iter().map(|e| (e.ii, e.jj)).collect()
+}
+
+#[test]
+fn graph_neighborhood_sorted_deduplicated_and_order_independent() {
+    let mut g: FactorGraph = FactorGraph::new();
+    assert_eq!(g.add_neighborhood_factors(0, 4, 1), 6);
+    assert_eq!(
+        pairs(&g),
+        vec![(0, 1), (1, 0), (1, 2), (2, 1), (2, 3), (3, 2)]
+    );
+    assert_eq!(g.add_neighborhood_factors(0, 4, 1), 0, "duplicates added");
+    // Insertion order does not matter.
+    let mut a: FactorGraph = FactorGraph::new();
+    let mut b: FactorGraph = FactorGraph::new();
+    let es = [(3, 1), (0, 2), (2, 0), (1, 3), (0, 2)];
+    a.add_edges(&es, None);
+    let mut rev = es;
+    rev.reverse();
+    b.add_edges(&rev, None);
+    assert_eq!(a, b);
+    assert_eq!(a.len(), 4);
+    assert_eq!(a.edges_touching(2), vec![0, 2]);
+}
+
+#[test]
+fn graph_proximity_follows_droid_rule() {
+    // 12 keyframes; distance = |i - j| except a loop: 11 is close to 0..=2.
+    let dist = |i: usize, j: usize| -> f64 {
+        if i >= 10 && j <= 2 {
+            1.0 + j as f64 * 0.1
+        } else {
+            3.0 * i.abs_diff(j) as f64
+        }
+    };
+    let mut g: FactorGraph = FactorGraph::new();
+    let p = ProximityParams::new(0, 0, 12, 1, 1, 7.0);
+    g.add_proximity_factors(&p, &dist).unwrap();
+    let e = pairs(&g);
+    // Neighbourhood: |i - j| <= radius + 1 = 2, both directions.
+    for i in 0..12usize {
+        for j in 0..12usize {
+            let d = i.abs_diff(j);
+            if d == 1 || d == 2 {
+                assert!(e.contains(&(i, j)), "missing neighbour ({i}, {j})");
+            }
+        }
+    }
+    // No candidate at distance 3 (cost 9 > 7) except the loop pairs.
+    assert!(!e.contains(&(5, 2)));
+    // Loop: candidates by distance (10,0)=(11,0) < (10,1)=(11,1) < (10,2)=(11,2). (10, 0)
+    // is accepted (both directions); NMS radius min(|i-j|-2, nms) = 1 suppresses its
+    // 4-neighbours (11, 0) and (10, 1); (11, 1) is accepted and suppresses (11, 2); (10, 2) is
+    // two steps from both and is accepted.
+    assert!(e.contains(&(10, 0)) && e.contains(&(0, 10)));
+    assert!(!e.contains(&(11, 0)) && !e.contains(&(10, 1)));
+    assert!(e.contains(&(11, 1)) && e.contains(&(1, 11)), "{e:?}");
+    assert!(e.contains(&(10, 2)) && !e.contains(&(11, 2)), "{e:?}");
+    // 11 keyframes x 2 neighbours x 2 directions, minus the first ones' missing ones, + 3 x 2.
+    assert_eq!(e.len(), 2 * (11 + 10) + 6);
+    // Deterministic.
+    let mut g2: FactorGraph = FactorGraph::new();
+    g2.add_proximity_factors(&p, &dist).unwrap();
+    assert_eq!(g, g2);
+    // Existing edges suppress: rerunning adds nothing.
+    assert_eq!(g.add_proximity_factors(&p, &dist).unwrap(), 0);
+    // Bad window.
+    assert!(
+        g.add_proximity_factors(&ProximityParams::new(5, 0, 3, 1, 1, 7.0), &dist)
+            .is_err()
+    );
+}
+
+#[test]
+fn graph_ageing_budget_and_inactive_store() {
+    let mut g: FactorGraph<u32> = FactorGraph::new();
+    g.add_edges(&[(0, 1), (1, 0)], None);
+    g.increment_age();
+    g.increment_age();
+    g.add_edges(&[(1, 2), (2, 1)], None);
+    g.increment_age();
+    // ages: (0,1),(1,0) = 3; (1,2),(2,1) = 1.
+    assert_eq!(g.retire_older_than(2), 2);
+    assert_eq!(pairs(&g), vec![(1, 2), (2, 1)]);
+    assert_eq!(g.inactive().len(), 2);
+    // A retired edge is not re-added.
+    assert_eq!(g.add_edges(&[(0, 1)], None), 0);
+    assert_eq!(g.inactive_within(1).count(), 0);
+    assert_eq!(g.inactive_within(0).count(), 2);
+    // Budget of 3 with 2 new edges: the oldest active edge retires, one stays.
+    for (_, _, age, payload) in g.edges_mut() {
+        *payload = *age;
+    }
+    g.increment_age();
+    g.add_edges(&[(2, 3)], None);
+    assert_eq!(g.add_edges(&[(3, 2), (3, 4)], Some(3)), 2);
+    assert_eq!(g.len(), 3);
+    assert_eq!(pairs(&g), vec![(2, 3), (3, 2), (3, 4)]);
+    assert!(
+        g.inactive()
+            .iter()
+            .any(|e| (e.ii, e.jj) == (2, 1) && e.payload == 1)
+    );
+    assert!(g.rm_factors_mask(&[true], false).is_err());
+    assert_eq!(g.rm_factors_mask(&[false, true, false], false).unwrap(), 1);
+    assert_eq!(pairs(&g), vec![(2, 3), (3, 4)]);
+}
+
+#[test]
+fn graph_rm_keyframe_shifts_indices_and_csr() {
+    let mut g: FactorGraph = FactorGraph::new();
+    g.add_neighborhood_factors(0, 5, 2);
+    g.add_edges(&[(0, 4)], None);
+    g.rm_factors(|e| (e.ii, e.jj) == (4, 3), true);
+    g.rm_factors(|e| (e.ii, e.jj) == (2, 0), true);
+    let dropped = g.rm_keyframe(2);
+    // Active edges touching 2 before: (0,2),(1,2),(2,1),(2,3),(2,4),(3,2),(4,2) = 7.
+    assert_eq!(dropped, 7);
+    assert_eq!(
+        pairs(&g),
+        vec![(0, 1), (0, 3), (1, 0), (1, 2), (2, 1), (2, 3)],
+        "edges (0,4),(1,3),(3,1),(3,4) shifted down"
+    );
+    // Inactive: (2,0) dropped, (4,3) -> (3,2).
+    let inact: Vec<_> = g.inactive().iter().map(|e| (e.ii, e.jj)).collect();
+    assert_eq!(inact, vec![(3, 2)]);
+    let csr = g.csr_by_pose(4).unwrap();
+    assert_eq!(csr.ptrs, vec![0, 3, 7, 10, 12]);
+    assert_eq!(csr.of(0), &[0, 1, 2]);
+    assert_eq!(csr.of(1), &[0, 2, 3, 4]);
+    assert_eq!(csr.of(2), &[3, 4, 5]);
+    assert_eq!(csr.of(3), &[1, 5]);
+    assert!(g.csr_by_pose(3).is_err());
+}
+
+// ---------------------------------------------------------------------------------------------
+// video
+// ---------------------------------------------------------------------------------------------
+
+fn shape() -> KeyframeShape {
+    KeyframeShape {
+        grid_height: 3,
+        grid_width: 4,
+        feature_dim: 8,
+        image_height: 6,
+        image_width: 8,
+    }
+}
+
+fn keyframe(i: usize) -> Keyframe {
+    let s = shape();
+    Keyframe {
+        tstamp_secs: i as f64 * 0.1,
+        frame_index: 2 * i,
+        cam_from_world: Se3::from_translation(DVec3::new(i as f64, 0.0, 0.0)),
+        disp: vec![1.0; s.cells()],
+        disp_sensor: None,
+        intrinsics: Intrinsics::new(40.0, 40.0, 2.0, 1.5),
+        image: vec![i as u8; s.image_height * s.image_width * 3],
+        features: vec![0.5; s.cells() * s.feature_dim],
+    }
+}
+
+#[test]
+fn video_push_full_remove_and_memory() {
+    let mut v = KeyframeBuffer::new(3, shape()).unwrap();
+    assert_eq!(v.memory_bytes(), std::mem::size_of::<KeyframeBuffer>());
+    for i in 0..3 {
+        assert_eq!(v.push(keyframe(i)).unwrap(), i);
+    }
+    let one = keyframe(0).memory_bytes();
+    assert_eq!(
+        one,
+        std::mem::size_of::<Keyframe>() + 12 * 4 + 6 * 8 * 3 + 12 * 8 * 4
+    );
+    assert_eq!(
+        v.memory_bytes(),
+        std::mem::size_of::<KeyframeBuffer>() + 3 * one
+    );
+    assert!(matches!(
+        v.push(keyframe(3)),
+        Err(VideoError::Full { capacity: 3 })
+    ));
+    let removed = v.remove(1).unwrap();
+    assert_eq!(removed.frame_index, 2);
+    assert_eq!(v.len(), 2);
+    assert_eq!(
+        v.get(1).unwrap().frame_index,
+        4,
+        "later keyframes shift down"
+    );
+    assert!(v.remove(5).is_err());
+    // Now there is room again, but stamps must increase.
+    assert!(matches!(
+        v.push(keyframe(1)),
+        Err(VideoError::Invalid {
+            field: "tstamp_secs",
+            ..
+        })
+    ));
+    assert!(v.push(keyframe(5)).is_ok());
+}
+
+#[test]
+fn video_push_checks_shapes_and_values() {
+    let mut v = KeyframeBuffer::new(4, shape()).unwrap();
+    let mut k = keyframe(0);
+    k.disp.pop();
+    assert!(matches!(
+        v.push(k),
+        Err(VideoError::Shape {
+            field: "disp",
+            expected: 12,
+            got: 11
+        })
+    ));
+    let mut k = keyframe(0);
+    k.features.push(0.0);
+    assert!(matches!(
+        v.push(k),
+        Err(VideoError::Shape {
+            field: "features",
+            ..
+        })
+    ));
+    let mut k = keyframe(0);
+    k.disp_sensor = Some(vec![-1.0; 12]);
+    assert!(matches!(
+        v.push(k),
+        Err(VideoError::Invalid {
+            field: "disp_sensor",
+            ..
+        })
+    ));
+    let mut k = keyframe(0);
+    k.intrinsics.fx = 0.0;
+    assert!(v.push(k).is_err());
+    assert!(v.is_empty());
+    assert!(KeyframeBuffer::new(0, shape()).is_err());
+}
+
+// ---------------------------------------------------------------------------------------------
+// traj_filler
+// ---------------------------------------------------------------------------------------------
+
+fn const_velocity(t: f64) -> Se3 {
+    let xi = [0.3, -0.1, 0.5, 0.05, 0.2, -0.1];
+    let start = Se3::exp(&[1.0, 2.0, 0.5, 0.3, -0.2, 0.1]);
+    start * Se3::exp(&xi.map(|v| v * t))
+}
+
+fn pose_err(a: &Se3, b: &Se3) -> f64 {
+    let d = (a.inverse() * *b).log();
+    d.iter().map(|v| v * v).sum::<f64>().sqrt()
+}
+
+fn stamp(t: f64) -> FrameStamp {
+    FrameStamp {
+        tstamp_secs: t,
+        measured: None,
+    }
+}
+
+#[test]
+fn filler_exact_at_keyframes_and_for_constant_velocity() {
+    let kf_t = [0.0, 0.4, 0.5, 1.3];
+    let kfs: Vec<KeyframePose> = kf_t
+        .iter()
+        .map(|&t| KeyframePose {
+            tstamp_secs: t,
+            world_from_cam: const_velocity(t),
+        })
+        .collect();
+    let frames: Vec<FrameStamp> = (0..=13).map(|i| stamp(i as f64 * 0.1)).collect();
+    let filled = fill_trajectory(&kfs, &frames).unwrap();
+    for f in &filled {
+        let e = pose_err(&f.world_from_cam, &const_velocity(f.tstamp_secs));
+        assert!(e < 1e-9, "t {} error {e} ({:?})", f.tstamp_secs, f.source);
+    }
+    assert_eq!(filled[4].source, FillSource::Keyframe(1));
+    assert_eq!(filled[4].world_from_cam, kfs[1].world_from_cam);
+    assert!(matches!(
+        filled[8].source,
+        FillSource::Interpolated { a: 2, .. }
+    ));
+    // A non-constant-velocity truth is not reproduced: the test can fail.
+    let wobbly = |t: f64| Se3::exp(&[t, (5.0 * t).sin(), 0.0, 0.0, t * t, 0.0]);
+    let kfs2: Vec<KeyframePose> = kf_t
+        .iter()
+        .map(|&t| KeyframePose {
+            tstamp_secs: t,
+            world_from_cam: wobbly(t),
+        })
+        .collect();
+    let f2 = fill_trajectory(&kfs2, &[stamp(0.9)]).unwrap();
+    assert!(pose_err(&f2[0].world_from_cam, &wobbly(0.9)) > 1e-3);
+}
+
+#[test]
+fn filler_outside_span_uses_measured_or_holds() {
+    let kfs = [
+        KeyframePose {
+            tstamp_secs: 1.0,
+            world_from_cam: const_velocity(1.0),
+        },
+        KeyframePose {
+            tstamp_secs: 2.0,
+            world_from_cam: const_velocity(2.0),
+        },
+    ];
+    let rel = Se3::from_translation(DVec3::new(0.0, 0.0, 0.25));
+    let frames = [
+        stamp(0.5),
+        FrameStamp {
+            tstamp_secs: 2.5,
+            measured: Some(MeasuredPose {
+                keyframe: 1,
+                kf_from_cam: rel,
+            }),
+        },
+        stamp(3.0),
+    ];
+    let f = fill_trajectory(&kfs, &frames).unwrap();
+    assert_eq!(f[0].source, FillSource::Held(0));
+    assert_eq!(f[0].world_from_cam, kfs[0].world_from_cam);
+    assert_eq!(f[1].source, FillSource::Measured(1));
+    assert!(pose_err(&f[1].world_from_cam, &(kfs[1].world_from_cam * rel)) < 1e-12);
+    assert_eq!(f[2].source, FillSource::Held(1));
+    let bad = [FrameStamp {
+        tstamp_secs: 3.0,
+        measured: Some(MeasuredPose {
+            keyframe: 7,
+            kf_from_cam: rel,
+        }),
+    }];
+    assert!(matches!(
+        fill_trajectory(&kfs, &bad),
+        Err(FillerError::BadAnchor { keyframe: 7, .. })
+    ));
+}
+
+#[test]
+fn filler_requires_monotone_stamps() {
+    let k = |t: f64| KeyframePose {
+        tstamp_secs: t,
+        world_from_cam: Se3::IDENTITY,
+    };
+    assert!(matches!(
+        fill_trajectory(&[k(1.0), k(1.0)], &[stamp(1.0)]),
+        Err(FillerError::Stamps {
+            what: "keyframe",
+            index: 1,
+            ..
+        })
+    ));
+    assert!(matches!(
+        fill_trajectory(&[k(0.0), k(1.0)], &[stamp(0.5), stamp(0.2)]),
+        Err(FillerError::Stamps {
+            what: "frame",
+            index: 1,
+            ..
+        })
+    ));
+    assert!(fill_trajectory(&[k(0.0)], &[stamp(f64::NAN)]).is_err());
+    assert!(matches!(
+        fill_trajectory(&[], &[stamp(0.0)]),
+        Err(FillerError::NoKeyframes)
+    ));
+    // Repeated frame stamps are fine.
+    assert_eq!(
+        fill_trajectory(&[k(0.0), k(1.0)], &[stamp(0.5), stamp(0.5)])
+            .unwrap()
+            .len(),
+        2
+    );
+}
+
+/// Not a check: prints match rates and timings for several descriptor settings
+/// (`cargo test --test system_parts features_report -- --ignored --nocapture`).
+#[test]
+#[ignore]
+fn features_report_settings() {
+    for dim in [32, 64, 128] {
+        let c = FeatureConfig {
+            dim,
+            ..FeatureConfig::default()
+        };
+        check_matching(&c, &[0, 20, 40, 60], 0.0);
+    }
+    let scene = sim_scene();
+    let rgb = scene.render(10).unwrap().rgb;
+    for dim in [64, 128] {
+        let fx = FeatureExtractor::new(&FeatureConfig {
+            dim,
+            ..FeatureConfig::default()
+        })
+        .unwrap();
+        let t0 = std::time::Instant::now();
+        let reps = 10;
+        for _ in 0..reps {
+            std::hint::black_box(fx.extract_rgb(&rgb).unwrap());
+        }
+        println!(
+            "dim {dim}: {:.1} ms per 320x240 frame ({} rayon threads)",
+            t0.elapsed().as_secs_f64() * 1e3 / reps as f64,
+            rayon::current_num_threads()
+        );
+    }
+}
