@@ -3,6 +3,9 @@
 /// Any error densa's library returns.
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
+    /// Correlation volumes.
+    #[error(transparent)]
+    Corr(#[from] crate::corr::CorrError),
     /// Configuration loading and validation.
     #[error(transparent)]
     Config(#[from] crate::config::ConfigError),

@@ -254,6 +254,93 @@ pub fn layouts() -> Vec<MirrorLayout> {
                 iproj
             }),
         },
+        MirrorLayout {
+            wgsl_name: "CorrVolumeParams",
+            file: "corr_volume.wgsl",
+            size: std::mem::size_of::<CorrVolumeParams>(),
+            align: std::mem::align_of::<CorrVolumeParams>(),
+            fields: field_offsets!(CorrVolumeParams {
+                edges, pixels, dim4, row_words, scale, pad0, pad1, pad2
+            }),
+        },
+        MirrorLayout {
+            wgsl_name: "CorrPoolParams",
+            file: "corr_pool.wgsl",
+            size: std::mem::size_of::<CorrPoolParams>(),
+            align: std::mem::align_of::<CorrPoolParams>(),
+            fields: field_offsets!(CorrPoolParams {
+                items, src_w, src_row_words, dst_h, dst_w, dst_row_words, pad0, pad1
+            }),
+        },
+        MirrorLayout {
+            wgsl_name: "CorrSampleParams",
+            file: "corr_sample.wgsl",
+            size: std::mem::size_of::<CorrSampleParams>(),
+            align: std::mem::align_of::<CorrSampleParams>(),
+            fields: field_offsets!(CorrSampleParams {
+                items, h2, w2, row_words, radius, channels, chan_offset, inv_scale
+            }),
+        },
+        MirrorLayout {
+            wgsl_name: "CorrAltParams",
+            file: "corr_alt.wgsl",
+            size: std::mem::size_of::<CorrAltParams>(),
+            align: std::mem::align_of::<CorrAltParams>(),
+            fields: field_offsets!(CorrAltParams {
+                items, pixels, dim4, frame_stride, src_offset, src_w, dst_offset, h2, w2,
+                radius, channels, chan_offset, scale, inv_scale, pad0, pad1
+            }),
+        },
+        MirrorLayout {
+            wgsl_name: "BaParams",
+            file: "ba_linearize.wgsl",
+            size: std::mem::size_of::<BaParams>(),
+            align: std::mem::align_of::<BaParams>(),
+            fields: field_offsets!(BaParams {
+                edges, pixels, width, frames, groups, pairs, huber, min_depth_ratio, intrinsics,
+                min_disp, alpha, pad0, pad1
+            }),
+        },
+        MirrorLayout {
+            wgsl_name: "BaParams",
+            file: "ba_accum.wgsl",
+            size: std::mem::size_of::<BaParams>(),
+            align: std::mem::align_of::<BaParams>(),
+            fields: field_offsets!(BaParams {
+                edges, pixels, width, frames, groups, pairs, huber, min_depth_ratio, intrinsics,
+                min_disp, alpha, pad0, pad1
+            }),
+        },
+        MirrorLayout {
+            wgsl_name: "BaParams",
+            file: "ba_depth.wgsl",
+            size: std::mem::size_of::<BaParams>(),
+            align: std::mem::align_of::<BaParams>(),
+            fields: field_offsets!(BaParams {
+                edges, pixels, width, frames, groups, pairs, huber, min_depth_ratio, intrinsics,
+                min_disp, alpha, pad0, pad1
+            }),
+        },
+        MirrorLayout {
+            wgsl_name: "BaParams",
+            file: "ba_schur.wgsl",
+            size: std::mem::size_of::<BaParams>(),
+            align: std::mem::align_of::<BaParams>(),
+            fields: field_offsets!(BaParams {
+                edges, pixels, width, frames, groups, pairs, huber, min_depth_ratio, intrinsics,
+                min_disp, alpha, pad0, pad1
+            }),
+        },
+        MirrorLayout {
+            wgsl_name: "BaParams",
+            file: "ba_backsub.wgsl",
+            size: std::mem::size_of::<BaParams>(),
+            align: std::mem::align_of::<BaParams>(),
+            fields: field_offsets!(BaParams {
+                edges, pixels, width, frames, groups, pairs, huber, min_depth_ratio, intrinsics,
+                min_disp, alpha, pad0, pad1
+            }),
+        },
     ]
 }
 
@@ -270,4 +357,152 @@ pub struct MirrorLayout {
     pub align: usize,
     /// Field names and offsets in declaration order.
     pub fields: FieldOffsets,
+}
+
+/// Uniform params of `shaders/corr_volume.wgsl` (both entry points). Scalars only, so the
+/// WGSL alignment is 4; the size is a multiple of 16 for the uniform binding.
+///
+/// Keep in sync with `shaders/corr_volume.wgsl` (`struct CorrVolumeParams`).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct CorrVolumeParams {
+    /// Edges in this chunk.
+    pub edges: u32,
+    /// Pixels per frame P = H·W.
+    pub pixels: u32,
+    /// D / 4.
+    pub dim4: u32,
+    /// Output words per volume row (P for f32, ceil(P / 2) for packed f16).
+    pub row_words: u32,
+    /// 1 / sqrt(D).
+    pub scale: f32,
+    /// Padding.
+    pub pad0: u32,
+    /// Padding.
+    pub pad1: u32,
+    /// Padding.
+    pub pad2: u32,
+}
+
+/// Uniform params of `shaders/corr_pool.wgsl`.
+///
+/// Keep in sync with `shaders/corr_pool.wgsl` (`struct CorrPoolParams`).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct CorrPoolParams {
+    /// Work items (output cells for f32, output words for f16).
+    pub items: u32,
+    /// Width of the source level.
+    pub src_w: u32,
+    /// Words per source row.
+    pub src_row_words: u32,
+    /// Output cell rows.
+    pub dst_h: u32,
+    /// Output cell columns.
+    pub dst_w: u32,
+    /// Words per output row.
+    pub dst_row_words: u32,
+    /// Padding.
+    pub pad0: u32,
+    /// Padding.
+    pub pad1: u32,
+}
+
+/// Uniform params of `shaders/corr_sample.wgsl` (one pyramid level).
+///
+/// Keep in sync with `shaders/corr_sample.wgsl` (`struct CorrSampleParams`).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct CorrSampleParams {
+    /// Source pixels in this chunk.
+    pub items: u32,
+    /// Cell rows of the level.
+    pub h2: u32,
+    /// Cell columns of the level.
+    pub w2: u32,
+    /// Words per volume row of the level.
+    pub row_words: u32,
+    /// Lookup radius r.
+    pub radius: u32,
+    /// Output channels per pixel C.
+    pub channels: u32,
+    /// First output channel of the level.
+    pub chan_offset: u32,
+    /// 1 / 2^k.
+    pub inv_scale: f32,
+}
+
+/// Uniform params of `shaders/corr_alt.wgsl` (both entry points).
+///
+/// Keep in sync with `shaders/corr_alt.wgsl` (`struct CorrAltParams`).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct CorrAltParams {
+    /// Work items of the dispatch.
+    pub items: u32,
+    /// Pixels per frame P.
+    pub pixels: u32,
+    /// D / 4.
+    pub dim4: u32,
+    /// vec4 words per frame of the feature pyramid.
+    pub frame_stride: u32,
+    /// Offset (vec4 words within a frame) of the level read.
+    pub src_offset: u32,
+    /// Width of the level read.
+    pub src_w: u32,
+    /// Offset of the level written (feature pooling).
+    pub dst_offset: u32,
+    /// Cell rows of level k.
+    pub h2: u32,
+    /// Cell columns of level k.
+    pub w2: u32,
+    /// Lookup radius r.
+    pub radius: u32,
+    /// Output channels per pixel C.
+    pub channels: u32,
+    /// First output channel of level k.
+    pub chan_offset: u32,
+    /// 1 / sqrt(D).
+    pub scale: f32,
+    /// 1 / 2^k.
+    pub inv_scale: f32,
+    /// Padding.
+    pub pad0: u32,
+    /// Padding.
+    pub pad1: u32,
+}
+
+/// Uniform parameters of the dense-BA kernels (`shaders/ba_*.wgsl`).
+///
+/// Keep in sync with `struct BaParams` in `shaders/ba_linearize.wgsl`, `ba_accum.wgsl`,
+/// `ba_depth.wgsl`, `ba_schur.wgsl` and `ba_backsub.wgsl` (declared identically in each).
+#[repr(C, align(16))]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
+pub struct BaParams {
+    /// Number of edges E.
+    pub edges: u32,
+    /// Pixels per frame H·W.
+    pub pixels: u32,
+    /// Grid width W.
+    pub width: u32,
+    /// Number of frames N.
+    pub frames: u32,
+    /// Partial sums per edge, `ceil(H·W / 64)`.
+    pub groups: u32,
+    /// Number of Schur edge pairs P.
+    pub pairs: u32,
+    /// Huber threshold (whitened pixels); `<= 0` disables it.
+    pub huber: f32,
+    /// Validity threshold on `Z_target / Z_source`.
+    pub min_depth_ratio: f32,
+    /// `(fx, fy, cx, cy)` at grid resolution.
+    pub intrinsics: [f32; 4],
+    /// Smallest inverse depth after retraction.
+    pub min_disp: f32,
+    /// Weight α of the sensor-depth term.
+    pub alpha: f32,
+    /// Padding.
+    pub pad0: u32,
+    /// Padding.
+    pub pad1: u32,
 }

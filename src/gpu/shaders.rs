@@ -61,16 +61,54 @@ impl Prelude {
 pub enum ShaderId {
     /// `geometry_check.wgsl`: evaluates the se3/proj preludes for the GPU-vs-CPU test.
     GeometryCheck,
+    /// `corr_volume.wgsl`: register-blocked all-pairs correlation volume (f32 / packed f16).
+    CorrVolume,
+    /// `corr_pool.wgsl`: 2×2 average pooling of a correlation pyramid level.
+    CorrPool,
+    /// `corr_sample.wgsl`: bilinear window lookup of one pyramid level.
+    CorrSample,
+    /// `corr_alt.wgsl`: feature-map pooling and the on-the-fly correlation lookup.
+    CorrAlt,
+    /// `ba_linearize.wgsl`: dense-BA residuals, Jacobians and per-workgroup block sums.
+    BaLinearize,
+    /// `ba_accum.wgsl`: dense-BA per-edge blocks from the partial sums.
+    BaAccum,
+    /// `ba_depth.wgsl`: dense-BA depth terms `C`, `w` per source pixel (CSR gather).
+    BaDepth,
+    /// `ba_schur.wgsl`: dense-BA Schur-complement pixel sums per edge pair.
+    BaSchur,
+    /// `ba_backsub.wgsl`: dense-BA depth back-substitution and retraction.
+    BaBacksub,
 }
 
 impl ShaderId {
     /// Every shader.
-    pub const ALL: [ShaderId; 1] = [Self::GeometryCheck];
+    pub const ALL: [ShaderId; 10] = [
+        Self::GeometryCheck,
+        Self::CorrVolume,
+        Self::CorrPool,
+        Self::CorrSample,
+        Self::CorrAlt,
+        Self::BaLinearize,
+        Self::BaAccum,
+        Self::BaDepth,
+        Self::BaSchur,
+        Self::BaBacksub,
+    ];
 
     /// File name relative to `shaders/`.
     pub fn file_name(&self) -> &'static str {
         match self {
             Self::GeometryCheck => "geometry_check.wgsl",
+            Self::CorrVolume => "corr_volume.wgsl",
+            Self::CorrPool => "corr_pool.wgsl",
+            Self::CorrSample => "corr_sample.wgsl",
+            Self::CorrAlt => "corr_alt.wgsl",
+            Self::BaLinearize => "ba_linearize.wgsl",
+            Self::BaAccum => "ba_accum.wgsl",
+            Self::BaDepth => "ba_depth.wgsl",
+            Self::BaSchur => "ba_schur.wgsl",
+            Self::BaBacksub => "ba_backsub.wgsl",
         }
     }
 
@@ -78,6 +116,15 @@ impl ShaderId {
     pub fn source(&self) -> &'static str {
         match self {
             Self::GeometryCheck => include_str!("../../shaders/geometry_check.wgsl"),
+            Self::CorrVolume => include_str!("../../shaders/corr_volume.wgsl"),
+            Self::CorrPool => include_str!("../../shaders/corr_pool.wgsl"),
+            Self::CorrSample => include_str!("../../shaders/corr_sample.wgsl"),
+            Self::CorrAlt => include_str!("../../shaders/corr_alt.wgsl"),
+            Self::BaLinearize => include_str!("../../shaders/ba_linearize.wgsl"),
+            Self::BaAccum => include_str!("../../shaders/ba_accum.wgsl"),
+            Self::BaDepth => include_str!("../../shaders/ba_depth.wgsl"),
+            Self::BaSchur => include_str!("../../shaders/ba_schur.wgsl"),
+            Self::BaBacksub => include_str!("../../shaders/ba_backsub.wgsl"),
         }
     }
 
@@ -85,6 +132,10 @@ impl ShaderId {
     pub fn preludes(&self) -> &'static [Prelude] {
         match self {
             Self::GeometryCheck => &[Prelude::Se3, Prelude::Proj],
+            Self::CorrVolume | Self::CorrPool | Self::CorrSample | Self::CorrAlt => &[],
+            Self::BaLinearize | Self::BaAccum | Self::BaDepth | Self::BaSchur | Self::BaBacksub => {
+                &[]
+            }
         }
     }
 }

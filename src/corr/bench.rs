@@ -1,0 +1,413 @@
+//! `densa bench corr`: throughput of the correlation backends on fixed synthetic shapes.
+//!
+//! Per shape (edges × H × W, D): the CPU volume (faer GEMM with the scale folded into alpha,
+//! into a reused pyramid), faer's raw GEMM of the same shape in the same run (column-major
+//! `Mat<f32>`, alpha 1, same thread count), the CPU pooling, lookup and on-the-fly lookup,
+//! and the same stages on the GPU when an adapter works (GPU times from timestamp queries
+//! when the device has them, else wall time around submit-and-wait; the lookup time excludes
+//! the readback). Each figure is the minimum over [`BenchOptions::repeats`] runs after one
+//! warm-up. GFLOP/s count `2·P²·D` flops per edge (`P = H·W`).
+//!
+//! Features are uniform in `[−1, 1)` (seeded); coordinates are each pixel plus a
+//! deterministic sub-pixel flow within ±[`FLOW_PX`].
+
+use super::{
+    CorrBackend, CorrConfig, CorrError, CorrPyramid, CpuCorr, Edge, FeatureMaps, GpuCorr,
+    GpuCorrOptions, VolumeStorage, reference,
+};
+use crate::gpu::{GpuContext, GpuOptions};
+use faer::linalg::matmul::matmul;
+use faer::{Accum, Mat, Par};
+use serde::Serialize;
+use std::time::Instant;
+
+/// Largest synthetic flow of the benchmark coordinates, pixels.
+pub const FLOW_PX: f32 = 4.0;
+/// Default number of timed runs per figure (the minimum is reported).
+pub const DEFAULT_REPEATS: usize = 3;
+/// Default edge counts.
+pub const DEFAULT_EDGES: [usize; 3] = [1, 8, 32];
+/// Default map sizes `(H, W)` (1/8 of 384×512 and 240×320).
+pub const DEFAULT_SIZES: [(usize, usize); 2] = [(48, 64), (30, 40)];
+/// Default feature dimension (DROID-SLAM's fnet).
+pub const DEFAULT_DIM: usize = 128;
+/// Frames the benchmark edges are drawn from.
+const BENCH_FRAMES: usize = 4;
+/// Seed of the synthetic features.
+const BENCH_SEED: u64 = 3;
+/// Milliseconds per second.
+const MS_PER_SEC: f64 = 1e3;
+/// Flops per giga-flop.
+const FLOPS_PER_GFLOP: f64 = 1e9;
+
+/// One benchmark shape.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+pub struct BenchShape {
+    /// Edges E.
+    pub edges: usize,
+    /// Map height H.
+    pub h: usize,
+    /// Map width W.
+    pub w: usize,
+    /// Feature dimension D.
+    pub d: usize,
+}
+
+/// What to run.
+#[derive(Clone, Debug)]
+pub struct BenchOptions {
+    /// Shapes (default: [`DEFAULT_EDGES`] × [`DEFAULT_SIZES`], D = [`DEFAULT_DIM`]).
+    pub shapes: Vec<BenchShape>,
+    /// Timed runs per figure (default [`DEFAULT_REPEATS`]).
+    pub repeats: usize,
+    /// Try the GPU backend (skipped with a note when no adapter works).
+    pub gpu: bool,
+    /// GPU backend options (f32 storage by default; f16 is measured separately).
+    pub gpu_options: GpuCorrOptions,
+    /// Levels and radius.
+    pub config: CorrConfig,
+}
+
+impl Default for BenchOptions {
+    fn default() -> Self {
+        let shapes = DEFAULT_SIZES
+            .iter()
+            .flat_map(|&(h, w)| {
+                DEFAULT_EDGES.iter().map(move |&edges| BenchShape {
+                    edges,
+                    h,
+                    w,
+                    d: DEFAULT_DIM,
+                })
+            })
+            .collect();
+        Self {
+            shapes,
+            repeats: DEFAULT_REPEATS,
+            gpu: true,
+            gpu_options: GpuCorrOptions::default(),
+            config: CorrConfig::default(),
+        }
+    }
+}
+
+/// Figures of one shape. GPU fields are None without an adapter.
+#[derive(Clone, Debug, Serialize)]
+pub struct ShapeReport {
+    /// Edges E.
+    pub edges: usize,
+    /// Map height H.
+    pub h: usize,
+    /// Map width W.
+    pub w: usize,
+    /// Feature dimension D.
+    pub d: usize,
+    /// CPU volume throughput, GFLOP/s.
+    pub cpu_gflops: f64,
+    /// faer's raw GEMM of the same shape, GFLOP/s.
+    pub faer_gemm_gflops: f64,
+    /// `cpu_gflops / faer_gemm_gflops`.
+    pub cpu_vs_faer: f64,
+    /// CPU volume (level 0), ms.
+    pub cpu_volume_ms: f64,
+    /// CPU pooling of levels 1.., ms.
+    pub cpu_pyramid_ms: f64,
+    /// CPU lookup, ms.
+    pub cpu_lookup_ms: f64,
+    /// CPU on-the-fly lookup, ms.
+    pub cpu_alt_lookup_ms: f64,
+    /// GPU volume throughput, GFLOP/s.
+    pub gpu_gflops: Option<f64>,
+    /// GPU volume, ms.
+    pub gpu_volume_ms: Option<f64>,
+    /// GPU pooling, ms.
+    pub gpu_pyramid_ms: Option<f64>,
+    /// GPU lookup, ms.
+    pub gpu_lookup_ms: Option<f64>,
+    /// GPU on-the-fly lookup (feature pooling + windows), ms.
+    pub gpu_alt_lookup_ms: Option<f64>,
+    /// GPU volume with f16 storage, ms.
+    pub gpu_f16_volume_ms: Option<f64>,
+    /// Largest `|f16 lookup − CPU f32 lookup|` over this shape.
+    pub f16_lookup_max_abs_err: Option<f64>,
+    /// Largest `|CPU f32 lookup|` (scale of the error above).
+    pub lookup_max_abs: f64,
+}
+
+/// The whole benchmark.
+#[derive(Clone, Debug, Serialize)]
+pub struct CorrBenchReport {
+    /// The adapter (`name (backend, type)`), or None when the GPU was skipped.
+    pub adapter: Option<String>,
+    /// Why the GPU was skipped, if it was.
+    pub gpu_note: Option<String>,
+    /// `timestamps` or `wall`.
+    pub gpu_timing: Option<String>,
+    /// rayon threads of the CPU backend.
+    pub cpu_threads: usize,
+    /// Levels and radius.
+    pub config: CorrConfig,
+    /// Best CPU volume GFLOP/s over the shapes.
+    pub cpu_gflops: f64,
+    /// Best raw faer GEMM GFLOP/s over the shapes.
+    pub faer_gemm_gflops: f64,
+    /// Best GPU volume GFLOP/s over the shapes.
+    pub gpu_gflops: Option<f64>,
+    /// Per shape.
+    pub shapes: Vec<ShapeReport>,
+}
+
+fn min_secs<T>(
+    repeats: usize,
+    mut f: impl FnMut() -> Result<T, CorrError>,
+) -> Result<f64, CorrError> {
+    f()?;
+    let mut best = f64::INFINITY;
+    for _ in 0..repeats.max(1) {
+        let t0 = Instant::now();
+        f()?;
+        best = best.min(t0.elapsed().as_secs_f64());
+    }
+    Ok(best)
+}
+
+fn min_by<T>(
+    repeats: usize,
+    mut f: impl FnMut() -> Result<(T, f64), CorrError>,
+) -> Result<(T, f64), CorrError> {
+    let (mut out, _) = f()?;
+    let mut best = f64::INFINITY;
+    for _ in 0..repeats.max(1) {
+        let (o, s) = f()?;
+        if s < best {
+            best = s;
+        }
+        out = o;
+    }
+    Ok((out, best))
+}
+
+/// Coordinates `[E, H, W, 2]`: each pixel plus a deterministic flow within ±[`FLOW_PX`].
+pub fn bench_coords(edges: usize, h: usize, w: usize) -> Vec<f32> {
+    /// Golden-ratio increment: a low-discrepancy sequence in [0, 1).
+    const PHI: f32 = 0.618_034;
+    let mut out = Vec::with_capacity(edges * h * w * 2);
+    let mut t = 0.0f32;
+    for _ in 0..edges {
+        for v in 0..h {
+            for u in 0..w {
+                t = (t + PHI).fract();
+                let s = (t + PHI).fract();
+                out.push(u as f32 + FLOW_PX * (2.0 * t - 1.0));
+                out.push(v as f32 + FLOW_PX * (2.0 * s - 1.0));
+            }
+        }
+    }
+    out
+}
+
+fn gflops(shape: &BenchShape, secs: f64) -> f64 {
+    let p = (shape.h * shape.w) as f64;
+    2.0 * p * p * shape.d as f64 * shape.edges as f64 / secs / FLOPS_PER_GFLOP
+}
+
+/// Runs the benchmark.
+pub fn run(options: &BenchOptions) -> Result<CorrBenchReport, CorrError> {
+    let cpu = CpuCorr::new(options.config)?;
+    let (ctx, gpu_note) = if options.gpu {
+        match GpuContext::new(&GpuOptions::default()) {
+            Ok(c) => (Some(c), None),
+            Err(e) => (None, Some(e.to_string())),
+        }
+    } else {
+        (None, Some("GPU not requested".to_string()))
+    };
+    let gpu = match &ctx {
+        Some(c) => Some(GpuCorr::new(
+            c,
+            options.config,
+            options.gpu_options.clone(),
+        )?),
+        None => None,
+    };
+    let gpu_f16 = match &ctx {
+        Some(c) => Some(GpuCorr::new(
+            c,
+            options.config,
+            GpuCorrOptions {
+                storage: VolumeStorage::F16,
+                ..options.gpu_options.clone()
+            },
+        )?),
+        None => None,
+    };
+    let mut timing = None;
+    let mut shapes = Vec::with_capacity(options.shapes.len());
+    for shape in &options.shapes {
+        let (h, w, d) = (shape.h, shape.w, shape.d);
+        let p = h * w;
+        let feats = reference::random_features(BENCH_SEED, BENCH_FRAMES, h, w, d);
+        let fmaps = FeatureMaps::new(&feats, BENCH_FRAMES, h, w, d)?;
+        let edges: Vec<Edge> = (0..shape.edges)
+            .map(|n| Edge::new(n % BENCH_FRAMES, (n + 1) % BENCH_FRAMES))
+            .collect();
+        let coords = bench_coords(shape.edges, h, w);
+        // CPU.
+        let mut pyr = CorrPyramid::zeros(0, h, w, options.config);
+        let cpu_volume = min_secs(options.repeats, || {
+            cpu.volume_into(&fmaps, &edges, &mut pyr)
+        })?;
+        let cpu_pool = min_secs(options.repeats, || {
+            cpu.pool_into(&mut pyr);
+            Ok(())
+        })?;
+        let mut out = vec![0.0f32; shape.edges * p * options.config.channels()];
+        let cpu_lookup = min_secs(options.repeats, || cpu.lookup_into(&pyr, &coords, &mut out))?;
+        let mut alt_out = vec![0.0f32; out.len()];
+        let cpu_alt = min_secs(options.repeats, || {
+            cpu.lookup_alt_into(&fmaps, &edges, &coords, &mut alt_out)
+        })?;
+        drop(pyr);
+        // faer's raw GEMM, same shape, same threads.
+        let a = Mat::<f32>::from_fn(p, d, |r, c| feats[r * d + c]);
+        let b = Mat::<f32>::from_fn(d, p, |r, c| feats[p * d + c * d + r]);
+        let mut dst = Mat::<f32>::zeros(p, p);
+        let faer_secs = min_secs(options.repeats, || {
+            for _ in 0..shape.edges {
+                matmul(
+                    dst.as_mut(),
+                    Accum::Replace,
+                    a.as_ref(),
+                    b.as_ref(),
+                    1.0,
+                    Par::rayon(0),
+                );
+            }
+            Ok(())
+        })?;
+        drop(dst);
+        let lookup_max_abs = out.iter().fold(0.0f64, |m, &v| m.max(f64::from(v).abs()));
+        let mut report = ShapeReport {
+            edges: shape.edges,
+            h,
+            w,
+            d,
+            cpu_gflops: gflops(shape, cpu_volume),
+            faer_gemm_gflops: gflops(shape, faer_secs),
+            cpu_vs_faer: faer_secs / cpu_volume,
+            cpu_volume_ms: cpu_volume * MS_PER_SEC,
+            cpu_pyramid_ms: cpu_pool * MS_PER_SEC,
+            cpu_lookup_ms: cpu_lookup * MS_PER_SEC,
+            cpu_alt_lookup_ms: cpu_alt * MS_PER_SEC,
+            gpu_gflops: None,
+            gpu_volume_ms: None,
+            gpu_pyramid_ms: None,
+            gpu_lookup_ms: None,
+            gpu_alt_lookup_ms: None,
+            gpu_f16_volume_ms: None,
+            f16_lookup_max_abs_err: None,
+            lookup_max_abs,
+        };
+        if let (Some(g), Some(g16)) = (&gpu, &gpu_f16) {
+            let mut vol = f64::INFINITY;
+            let mut pool = f64::INFINITY;
+            let mut stamps = false;
+            for _ in 0..=options.repeats.max(1) {
+                let (pyr, t) = g.build_profiled(&fmaps, &edges)?;
+                drop(pyr);
+                vol = vol.min(t.volume_secs);
+                pool = pool.min(t.pool_secs);
+                stamps = t.from_timestamps;
+            }
+            let gpyr = g.build(&fmaps, &edges)?;
+            let (_, look) = min_by(options.repeats, || {
+                g.lookup_profiled(&gpyr, &coords)
+                    .map(|(o, t)| (o, t.lookup_secs))
+            })?;
+            drop(gpyr);
+            let (_, alt) = min_by(options.repeats, || {
+                g.lookup_alt_profiled(&fmaps, &edges, &coords)
+                    .map(|(o, t)| (o, t.pool_secs + t.lookup_secs))
+            })?;
+            let mut vol16 = f64::INFINITY;
+            for _ in 0..=options.repeats.max(1) {
+                let (pyr, t) = g16.build_profiled(&fmaps, &edges)?;
+                drop(pyr);
+                vol16 = vol16.min(t.volume_secs);
+            }
+            let p16 = g16.build(&fmaps, &edges)?;
+            let out16 = g16.lookup(&p16, &coords)?;
+            let err16 = out16
+                .iter()
+                .zip(&out)
+                .fold(0.0f64, |m, (&x, &y)| m.max(f64::from(x - y).abs()));
+            timing = Some(if stamps { "timestamps" } else { "wall" }.to_string());
+            report.gpu_gflops = Some(gflops(shape, vol));
+            report.gpu_volume_ms = Some(vol * MS_PER_SEC);
+            report.gpu_pyramid_ms = Some(pool * MS_PER_SEC);
+            report.gpu_lookup_ms = Some(look * MS_PER_SEC);
+            report.gpu_alt_lookup_ms = Some(alt * MS_PER_SEC);
+            report.gpu_f16_volume_ms = Some(vol16 * MS_PER_SEC);
+            report.f16_lookup_max_abs_err = Some(err16);
+        }
+        tracing::info!(?report, "corr bench shape done");
+        shapes.push(report);
+    }
+    let best = |f: fn(&ShapeReport) -> Option<f64>| {
+        shapes
+            .iter()
+            .filter_map(f)
+            .fold(None, |m: Option<f64>, v| Some(m.map_or(v, |m| m.max(v))))
+    };
+    Ok(CorrBenchReport {
+        adapter: ctx.as_ref().map(|c| c.report().short()),
+        gpu_note,
+        gpu_timing: timing,
+        cpu_threads: cpu.threads(),
+        config: options.config,
+        cpu_gflops: best(|s| Some(s.cpu_gflops)).unwrap_or(0.0),
+        faer_gemm_gflops: best(|s| Some(s.faer_gemm_gflops)).unwrap_or(0.0),
+        gpu_gflops: best(|s| s.gpu_gflops),
+        shapes,
+    })
+}
+
+impl CorrBenchReport {
+    /// A plain-text table, one line per shape.
+    pub fn table(&self) -> String {
+        let mut s = format!(
+            "corr bench: cpu threads {}, adapter {}, gpu timing {}\n",
+            self.cpu_threads,
+            self.adapter.as_deref().unwrap_or("none"),
+            self.gpu_timing.as_deref().unwrap_or("-"),
+        );
+        s.push_str(
+            "  E   HxW     D | cpu GF/s faer GF/s ratio | cpu vol  pyr   look   alt (ms) | gpu GF/s  vol    pyr    look   alt   f16vol (ms) f16 err\n",
+        );
+        let o = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.1}"));
+        for r in &self.shapes {
+            s.push_str(&format!(
+                "{:3} {:2}x{:<3} {:4} | {:8.1} {:9.1} {:5.2} | {:7.1} {:5.1} {:6.2} {:6.1} | {:>8} {:>6} {:>6} {:>6} {:>6} {:>6} {}\n",
+                r.edges,
+                r.h,
+                r.w,
+                r.d,
+                r.cpu_gflops,
+                r.faer_gemm_gflops,
+                r.cpu_vs_faer,
+                r.cpu_volume_ms,
+                r.cpu_pyramid_ms,
+                r.cpu_lookup_ms,
+                r.cpu_alt_lookup_ms,
+                o(r.gpu_gflops),
+                o(r.gpu_volume_ms),
+                o(r.gpu_pyramid_ms),
+                o(r.gpu_lookup_ms),
+                o(r.gpu_alt_lookup_ms),
+                o(r.gpu_f16_volume_ms),
+                r.f16_lookup_max_abs_err.map_or("-".to_string(), |v| format!("{v:.2e}")),
+            ));
+        }
+        s
+    }
+}
