@@ -3,6 +3,9 @@
 /// Any error densa's library returns.
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
+    /// Dense bundle adjustment.
+    #[error(transparent)]
+    Ba(#[from] crate::ba::BaError),
     /// Correlation volumes.
     #[error(transparent)]
     Corr(#[from] crate::corr::CorrError),

@@ -260,7 +260,14 @@ pub fn layouts() -> Vec<MirrorLayout> {
             size: std::mem::size_of::<CorrVolumeParams>(),
             align: std::mem::align_of::<CorrVolumeParams>(),
             fields: field_offsets!(CorrVolumeParams {
-                edges, pixels, dim4, row_words, scale, pad0, pad1, pad2
+                edges,
+                pixels,
+                dim4,
+                row_words,
+                scale,
+                pad0,
+                pad1,
+                pad2
             }),
         },
         MirrorLayout {
@@ -269,7 +276,14 @@ pub fn layouts() -> Vec<MirrorLayout> {
             size: std::mem::size_of::<CorrPoolParams>(),
             align: std::mem::align_of::<CorrPoolParams>(),
             fields: field_offsets!(CorrPoolParams {
-                items, src_w, src_row_words, dst_h, dst_w, dst_row_words, pad0, pad1
+                items,
+                src_w,
+                src_row_words,
+                dst_h,
+                dst_w,
+                dst_row_words,
+                pad0,
+                pad1
             }),
         },
         MirrorLayout {
@@ -278,7 +292,14 @@ pub fn layouts() -> Vec<MirrorLayout> {
             size: std::mem::size_of::<CorrSampleParams>(),
             align: std::mem::align_of::<CorrSampleParams>(),
             fields: field_offsets!(CorrSampleParams {
-                items, h2, w2, row_words, radius, channels, chan_offset, inv_scale
+                items,
+                h2,
+                w2,
+                row_words,
+                radius,
+                channels,
+                chan_offset,
+                inv_scale
             }),
         },
         MirrorLayout {
@@ -287,8 +308,22 @@ pub fn layouts() -> Vec<MirrorLayout> {
             size: std::mem::size_of::<CorrAltParams>(),
             align: std::mem::align_of::<CorrAltParams>(),
             fields: field_offsets!(CorrAltParams {
-                items, pixels, dim4, frame_stride, src_offset, src_w, dst_offset, h2, w2,
-                radius, channels, chan_offset, scale, inv_scale, pad0, pad1
+                items,
+                pixels,
+                dim4,
+                frame_stride,
+                src_offset,
+                src_w,
+                dst_offset,
+                h2,
+                w2,
+                radius,
+                channels,
+                chan_offset,
+                scale,
+                inv_scale,
+                pad0,
+                pad1
             }),
         },
         MirrorLayout {
@@ -297,8 +332,19 @@ pub fn layouts() -> Vec<MirrorLayout> {
             size: std::mem::size_of::<BaParams>(),
             align: std::mem::align_of::<BaParams>(),
             fields: field_offsets!(BaParams {
-                edges, pixels, width, frames, groups, pairs, huber, min_depth_ratio, intrinsics,
-                min_disp, alpha, pad0, pad1
+                edges,
+                pixels,
+                width,
+                frames,
+                groups,
+                pairs,
+                huber,
+                min_depth_ratio,
+                intrinsics,
+                min_disp,
+                alpha,
+                pad0,
+                pad1
             }),
         },
         MirrorLayout {
@@ -307,8 +353,19 @@ pub fn layouts() -> Vec<MirrorLayout> {
             size: std::mem::size_of::<BaParams>(),
             align: std::mem::align_of::<BaParams>(),
             fields: field_offsets!(BaParams {
-                edges, pixels, width, frames, groups, pairs, huber, min_depth_ratio, intrinsics,
-                min_disp, alpha, pad0, pad1
+                edges,
+                pixels,
+                width,
+                frames,
+                groups,
+                pairs,
+                huber,
+                min_depth_ratio,
+                intrinsics,
+                min_disp,
+                alpha,
+                pad0,
+                pad1
             }),
         },
         MirrorLayout {
@@ -317,8 +374,19 @@ pub fn layouts() -> Vec<MirrorLayout> {
             size: std::mem::size_of::<BaParams>(),
             align: std::mem::align_of::<BaParams>(),
             fields: field_offsets!(BaParams {
-                edges, pixels, width, frames, groups, pairs, huber, min_depth_ratio, intrinsics,
-                min_disp, alpha, pad0, pad1
+                edges,
+                pixels,
+                width,
+                frames,
+                groups,
+                pairs,
+                huber,
+                min_depth_ratio,
+                intrinsics,
+                min_disp,
+                alpha,
+                pad0,
+                pad1
             }),
         },
         MirrorLayout {
@@ -327,8 +395,19 @@ pub fn layouts() -> Vec<MirrorLayout> {
             size: std::mem::size_of::<BaParams>(),
             align: std::mem::align_of::<BaParams>(),
             fields: field_offsets!(BaParams {
-                edges, pixels, width, frames, groups, pairs, huber, min_depth_ratio, intrinsics,
-                min_disp, alpha, pad0, pad1
+                edges,
+                pixels,
+                width,
+                frames,
+                groups,
+                pairs,
+                huber,
+                min_depth_ratio,
+                intrinsics,
+                min_disp,
+                alpha,
+                pad0,
+                pad1
             }),
         },
         MirrorLayout {
@@ -337,8 +416,19 @@ pub fn layouts() -> Vec<MirrorLayout> {
             size: std::mem::size_of::<BaParams>(),
             align: std::mem::align_of::<BaParams>(),
             fields: field_offsets!(BaParams {
-                edges, pixels, width, frames, groups, pairs, huber, min_depth_ratio, intrinsics,
-                min_disp, alpha, pad0, pad1
+                edges,
+                pixels,
+                width,
+                frames,
+                groups,
+                pairs,
+                huber,
+                min_depth_ratio,
+                intrinsics,
+                min_disp,
+                alpha,
+                pad0,
+                pad1
             }),
         },
     ]

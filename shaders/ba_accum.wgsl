@@ -1,0 +1,66 @@
+// ba_accum.wgsl: second reduction pass of dense bundle adjustment: per-edge blocks from the
+// per-workgroup partial sums of ba_linearize.wgsl, gathered in a fixed order (no atomics).
+//
+// One invocation per (edge e, component k < 28): blocks[e, k] = Σ_g partials[e, g, k].
+// The host then maps the K-space blocks to pose-pair blocks A_aᵀ H_K A_b in f64 and sums
+// them per pose pair (src/ba/schur.rs, assemble_pose_blocks).
+
+// Uniform parameters shared by the ba_*.wgsl kernels.
+// Keep in sync with `BaParams` in src/gpu/gpu_data.rs (declared identically in every
+// ba_*.wgsl file).
+struct BaParams {
+    // Number of edges E.
+    edges: u32,
+    // Pixels per frame H·W.
+    pixels: u32,
+    // Grid width W.
+    width: u32,
+    // Number of frames N.
+    frames: u32,
+    // Partial sums per edge: ceil(H·W / BA_WG_SIZE).
+    groups: u32,
+    // Number of Schur edge pairs P.
+    pairs: u32,
+    // Huber threshold (whitened pixels); <= 0 disables it.
+    huber: f32,
+    // Validity threshold on Z_target / Z_source.
+    min_depth_ratio: f32,
+    // (fx, fy, cx, cy) at grid resolution.
+    intrinsics: vec4<f32>,
+    // Smallest inverse depth after retraction.
+    min_disp: f32,
+    // Weight α of the sensor-depth term.
+    alpha: f32,
+    pad0: u32,
+    pad1: u32,
+}
+
+// Workgroup size of every ba kernel. Keep in sync with `BA_WG_SIZE` in src/ba/gpu.rs.
+const BA_WG_SIZE: u32 = 64u;
+// Floats per edge block: upper triangle of H_K (21), v_K (6), cost (1).
+const BA_BLOCK_LEN: u32 = 28u;
+// Floats per edge and pixel: e_K (6), c, w.
+const BA_PIXEL_LEN: u32 = 8u;
+// Floats per Schur pair: M_ab (36, row-major), r_a (6).
+const BA_PAIR_LEN: u32 = 42u;
+
+@group(0) @binding(0) var<uniform> params: BaParams;
+// [E, G, 28] partial sums.
+@group(0) @binding(1) var<storage, read> partials: array<f32>;
+// [E, 28] per-edge blocks.
+@group(0) @binding(2) var<storage, read_write> blocks: array<f32>;
+
+@compute @workgroup_size(64)
+fn ba_accum_edges(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let idx = gid.x;
+    if (idx >= params.edges * BA_BLOCK_LEN) {
+        return;
+    }
+    let e = idx / BA_BLOCK_LEN;
+    let k = idx % BA_BLOCK_LEN;
+    var sum = 0.0;
+    for (var g = 0u; g < params.groups; g++) {
+        sum += partials[(e * params.groups + g) * BA_BLOCK_LEN + k];
+    }
+    blocks[idx] = sum;
+}

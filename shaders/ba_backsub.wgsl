@@ -1,0 +1,85 @@
+// ba_backsub.wgsl: depth back-substitution and retraction of dense bundle adjustment
+// (DROID-SLAM §3.3): per source pixel with C > 0,
+//   Δd = (w − Σ_e e_K,e · y_e) / C,   d ← max(d + Δd, min_disp),
+// where y_e = A_i Δξ_i + A_j Δξ_j is computed per edge on the host. The f32 twin of
+// src/ba/schur.rs (back_substitute) and src/ba/retract.rs (depths; poses are retracted on
+// the host in f64).
+
+// Uniform parameters shared by the ba_*.wgsl kernels.
+// Keep in sync with `BaParams` in src/gpu/gpu_data.rs (declared identically in every
+// ba_*.wgsl file).
+struct BaParams {
+    // Number of edges E.
+    edges: u32,
+    // Pixels per frame H·W.
+    pixels: u32,
+    // Grid width W.
+    width: u32,
+    // Number of frames N.
+    frames: u32,
+    // Partial sums per edge: ceil(H·W / BA_WG_SIZE).
+    groups: u32,
+    // Number of Schur edge pairs P.
+    pairs: u32,
+    // Huber threshold (whitened pixels); <= 0 disables it.
+    huber: f32,
+    // Validity threshold on Z_target / Z_source.
+    min_depth_ratio: f32,
+    // (fx, fy, cx, cy) at grid resolution.
+    intrinsics: vec4<f32>,
+    // Smallest inverse depth after retraction.
+    min_disp: f32,
+    // Weight α of the sensor-depth term.
+    alpha: f32,
+    pad0: u32,
+    pad1: u32,
+}
+
+// Workgroup size of every ba kernel. Keep in sync with `BA_WG_SIZE` in src/ba/gpu.rs.
+const BA_WG_SIZE: u32 = 64u;
+// Floats per edge block: upper triangle of H_K (21), v_K (6), cost (1).
+const BA_BLOCK_LEN: u32 = 28u;
+// Floats per edge and pixel: e_K (6), c, w.
+const BA_PIXEL_LEN: u32 = 8u;
+// Floats per Schur pair: M_ab (36, row-major), r_a (6).
+const BA_PAIR_LEN: u32 = 42u;
+
+@group(0) @binding(0) var<uniform> params: BaParams;
+// [N + 1] edge pointers per source frame, then [E] edge indices.
+@group(0) @binding(1) var<storage, read> csr: array<u32>;
+// [E, 6] y_e.
+@group(0) @binding(2) var<storage, read> edge_y: array<f32>;
+// [E, H, W, 8] e_K, c, w.
+@group(0) @binding(3) var<storage, read> pixel_out: array<f32>;
+// [N, H, W, 2] (C, w).
+@group(0) @binding(4) var<storage, read> cw: array<f32>;
+// [N, H, W] inverse depths, updated in place.
+@group(0) @binding(5) var<storage, read_write> disps: array<f32>;
+// [N, H, W] the applied Δd (0 where the depth is not a variable).
+@group(0) @binding(6) var<storage, read_write> delta: array<f32>;
+
+@compute @workgroup_size(64)
+fn ba_backsub(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let idx = gid.x;
+    if (idx >= params.frames * params.pixels) {
+        return;
+    }
+    let c = cw[idx * 2u];
+    if (c <= 0.0) {
+        delta[idx] = 0.0;
+        return;
+    }
+    let frame = idx / params.pixels;
+    let p = idx % params.pixels;
+    var acc = cw[idx * 2u + 1u];
+    for (var t = csr[frame]; t < csr[frame + 1u]; t++) {
+        let e = csr[params.frames + 1u + t];
+        let base = (e * params.pixels + p) * BA_PIXEL_LEN;
+        for (var k = 0u; k < 6u; k++) {
+            acc -= pixel_out[base + k] * edge_y[e * 6u + k];
+        }
+    }
+    let dd = acc / c;
+    disps[idx] = max(disps[idx] + dd, params.min_disp);
+    delta[idx] = dd;
+}

@@ -1,0 +1,101 @@
+// ba_schur.wgsl: pixel sums of the Schur complement of dense bundle adjustment
+// (DROID-SLAM §3.3): for each pair (a, b), a <= b, of edges out of the same source frame,
+//   M_ab = Σ_p e_K,a e_K,bᵀ / C_p   (6x6),   r_a = Σ_p e_K,a w_p / C_p   (6)
+// over pixels with C_p > 0. One workgroup per pair: threads stride over the pixels, then a
+// workgroup tree reduction (no atomics). The host maps M_ab to pose blocks A_sᵀ M_ab A_t in
+// f64 and subtracts them from B (src/ba/schur.rs, apply_schur_sums).
+
+// Uniform parameters shared by the ba_*.wgsl kernels.
+// Keep in sync with `BaParams` in src/gpu/gpu_data.rs (declared identically in every
+// ba_*.wgsl file).
+struct BaParams {
+    // Number of edges E.
+    edges: u32,
+    // Pixels per frame H·W.
+    pixels: u32,
+    // Grid width W.
+    width: u32,
+    // Number of frames N.
+    frames: u32,
+    // Partial sums per edge: ceil(H·W / BA_WG_SIZE).
+    groups: u32,
+    // Number of Schur edge pairs P.
+    pairs: u32,
+    // Huber threshold (whitened pixels); <= 0 disables it.
+    huber: f32,
+    // Validity threshold on Z_target / Z_source.
+    min_depth_ratio: f32,
+    // (fx, fy, cx, cy) at grid resolution.
+    intrinsics: vec4<f32>,
+    // Smallest inverse depth after retraction.
+    min_disp: f32,
+    // Weight α of the sensor-depth term.
+    alpha: f32,
+    pad0: u32,
+    pad1: u32,
+}
+
+// Workgroup size of every ba kernel. Keep in sync with `BA_WG_SIZE` in src/ba/gpu.rs.
+const BA_WG_SIZE: u32 = 64u;
+// Floats per edge block: upper triangle of H_K (21), v_K (6), cost (1).
+const BA_BLOCK_LEN: u32 = 28u;
+// Floats per edge and pixel: e_K (6), c, w.
+const BA_PIXEL_LEN: u32 = 8u;
+// Floats per Schur pair: M_ab (36, row-major), r_a (6).
+const BA_PAIR_LEN: u32 = 42u;
+
+@group(0) @binding(0) var<uniform> params: BaParams;
+// [P, 2] edge indices (a, b).
+@group(0) @binding(1) var<storage, read> pairs: array<u32>;
+// [E] source frame of each edge.
+@group(0) @binding(2) var<storage, read> edge_src: array<u32>;
+// [E, H, W, 8] e_K, c, w.
+@group(0) @binding(3) var<storage, read> pixel_out: array<f32>;
+// [N, H, W, 2] (C, w).
+@group(0) @binding(4) var<storage, read> cw: array<f32>;
+// [P, 42] M_ab (row-major), r_a.
+@group(0) @binding(5) var<storage, read_write> pair_out: array<f32>;
+
+var<workgroup> shared_acc: array<array<f32, 42>, 64>;
+
+@compute @workgroup_size(64)
+fn ba_schur_pairs(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
+    let pair = wid.x;
+    let ea = pairs[pair * 2u];
+    let eb = pairs[pair * 2u + 1u];
+    let frame = edge_src[ea];
+    var acc: array<f32, 42>;
+    for (var p = lid; p < params.pixels; p += BA_WG_SIZE) {
+        let k = frame * params.pixels + p;
+        let c = cw[k * 2u];
+        if (c > 0.0) {
+            let inv = 1.0 / c;
+            let w = cw[k * 2u + 1u];
+            let base_a = (ea * params.pixels + p) * BA_PIXEL_LEN;
+            let base_b = (eb * params.pixels + p) * BA_PIXEL_LEN;
+            for (var r = 0u; r < 6u; r++) {
+                let ua = pixel_out[base_a + r] * inv;
+                for (var s = 0u; s < 6u; s++) {
+                    acc[r * 6u + s] += ua * pixel_out[base_b + s];
+                }
+                acc[36u + r] += ua * w;
+            }
+        }
+    }
+    shared_acc[lid] = acc;
+    workgroupBarrier();
+    for (var stride = BA_WG_SIZE / 2u; stride > 0u; stride = stride / 2u) {
+        if (lid < stride) {
+            for (var k = 0u; k < BA_PAIR_LEN; k++) {
+                shared_acc[lid][k] += shared_acc[lid + stride][k];
+            }
+        }
+        workgroupBarrier();
+    }
+    if (lid < BA_PAIR_LEN) {
+        pair_out[pair * BA_PAIR_LEN + lid] = shared_acc[0][lid];
+    }
+}
