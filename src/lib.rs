@@ -15,15 +15,24 @@
 //! - Pixel coordinates put the centre of the top-left pixel at (0, 0).
 //! - Units go in names: `_secs`, `_m`, `_px`.
 
+pub mod ba;
+pub mod config;
+pub mod corr;
 pub mod error;
-pub mod fsutil;
 pub mod eval;
+pub mod features;
+pub mod fsutil;
 pub mod geometry;
 pub mod gpu;
+pub mod graph;
 pub mod io;
 pub mod net;
 pub mod sim;
+pub mod slam;
+pub mod traj_filler;
 pub mod trajectory;
+pub mod update;
+pub mod video;
 
 pub use error::Error;
 pub use trajectory::Trajectory;

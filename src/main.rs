@@ -8,7 +8,9 @@ use densa::Trajectory;
 use densa::eval::{Alignment, EvalOptions};
 use densa::gpu::{BackendRequest, GpuOptions};
 use densa::io::ply::{PointCloud, write_ply};
-use densa::sim::{SimConfig, SimPath, SimScene};
+use densa::sim::{SimConfig, SimDataset, SimPath, SimScene};
+use densa::slam::output::{RunOptions, run_dataset};
+use densa::slam::{SlamMode, SystemTuning};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::PathBuf;
 use std::time::Instant;
@@ -87,6 +89,9 @@ struct DemoArgs {
     /// Also write each frame's RGB (and right image) as PNG under OUT/images.
     #[arg(long)]
     save_images: bool,
+    /// Sensor mode the SLAM run uses: mono, stereo or rgbd.
+    #[arg(long, default_value = "rgbd")]
+    mode: String,
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -103,13 +108,25 @@ enum DemoPath {
 struct RunArgs {
     /// Dataset folder.
     dir: PathBuf,
-    /// Dataset layout.
+    /// Dataset layout: tum, euroc, kitti or folder.
     #[arg(long, default_value = "tum")]
     format: String,
     /// Sensor mode: mono, stereo, rgbd or prior.
     #[arg(long, default_value = "rgbd")]
     mode: String,
-    /// Output folder.
+    /// Starting configuration: droid, tum, euroc or kitti (default: from --format).
+    #[arg(long)]
+    preset: Option<String>,
+    /// TOML file overlaid on the preset (only the keys it names change).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Take every n-th input frame (overrides the preset's input.stride).
+    #[arg(long)]
+    stride: Option<usize>,
+    /// At most this many frames (overrides input.max_frames).
+    #[arg(long)]
+    max_frames: Option<usize>,
+    /// Output folder: trajectory.tum, keyframes.tum, points.ply, summary.json.
     #[arg(long, default_value = "out/run")]
     out: PathBuf,
 }
@@ -138,6 +155,9 @@ struct EvalArgs {
 struct BenchArgs {
     /// What to benchmark: corr, ba or net.
     what: String,
+    /// Timed runs per figure (default: the benchmark's own).
+    #[arg(long)]
+    repeats: Option<usize>,
     /// Print JSON.
     #[arg(long)]
     json: bool,
@@ -195,15 +215,24 @@ fn dispatch(cli: &Cli) -> Result<()> {
         ..GpuOptions::default()
     };
     match &cli.command {
-        Command::Demo(a) => demo(a, cli.quiet),
-        Command::Run(a) => run(a),
+        Command::Demo(a) => demo(a, cpu_backend_name(cli.backend), cli.quiet),
+        Command::Run(a) => run(a, cpu_backend_name(cli.backend), cli.quiet),
         Command::Eval(a) => eval(a),
-        Command::Bench(a) => bench(a),
+        Command::Bench(a) => bench(a, cli.backend),
         Command::Info(a) => info(a, &gpu_options, cli.backend),
     }
 }
 
-fn demo(a: &DemoArgs, quiet: bool) -> Result<()> {
+fn cpu_backend_name(request: BackendRequest) -> &'static str {
+    if request == BackendRequest::Gpu {
+        tracing::warn!(
+            "the SLAM system runs on the CPU backend for now; the GPU kernels serve correlation and the benches"
+        );
+    }
+    "cpu"
+}
+
+fn demo(a: &DemoArgs, backend: &str, quiet: bool) -> Result<()> {
     let config = SimConfig {
         width: a.width,
         height: a.height,
@@ -224,11 +253,10 @@ fn demo(a: &DemoArgs, quiet: bool) -> Result<()> {
     if a.save_images {
         std::fs::create_dir_all(a.out.join("images"))?;
     }
+    let mode: SlamMode = a.mode.parse()?;
     let started = Instant::now();
-    let bar = progress(scene.len() as u64, quiet, "render");
     let mut cloud = PointCloud::default();
-    for i in 0..scene.len() {
-        let want_points = i % a.ply_stride == 0;
+    for i in (0..scene.len()).step_by(a.ply_stride) {
         let frame = scene
             .render_with(
                 i,
@@ -237,13 +265,11 @@ fn demo(a: &DemoArgs, quiet: bool) -> Result<()> {
                 },
             )
             .with_context(|| format!("rendering frame {i}"))?;
-        if want_points {
-            let (points, colors) = scene.points_from_depth(&frame, a.ply_stride)?;
-            cloud
-                .points
-                .extend(points.iter().map(|p| p.as_vec3().to_array()));
-            cloud.colors.extend(colors);
-        }
+        let (points, colors) = scene.points_from_depth(&frame, a.ply_stride)?;
+        cloud
+            .points
+            .extend(points.iter().map(|p| p.as_vec3().to_array()));
+        cloud.colors.extend(colors);
         if a.save_images {
             let dir = a.out.join("images");
             densa::io::image_io::save_rgb(&dir.join(format!("{i:06}_left.png")), &frame.rgb)?;
@@ -251,37 +277,16 @@ fn demo(a: &DemoArgs, quiet: bool) -> Result<()> {
                 densa::io::image_io::save_rgb(&dir.join(format!("{i:06}_right.png")), right)?;
             }
         }
-        bar.inc(1);
     }
-    bar.finish_and_clear();
-    let render_secs = started.elapsed().as_secs_f64();
     let gt = scene.ground_truth();
     gt.write_tum(&a.out.join("groundtruth.tum"))?;
     write_ply(&a.out.join("points_gt.ply"), &cloud)?;
-    let k = scene.intrinsics();
-    let summary = serde_json::json!({
-        "scene": "sim",
-        "frames": scene.len(),
-        "width": a.width,
-        "height": a.height,
-        "intrinsics": [k.fx, k.fy, k.cx, k.cy],
-        "baseline_m": config.baseline_m,
-        "render_wall_s": render_secs,
-        "points": cloud.points.len(),
-        "outputs": ["groundtruth.tum", "points_gt.ply"],
-        "slam": "not built yet: the SLAM system arrives with issue 5",
-    });
-    densa::fsutil::write_atomic(&a.out.join("summary.json"), |w| {
-        serde_json::to_writer_pretty(&mut *w, &summary).map_err(std::io::Error::other)?;
-        writeln!(w)
-    })?;
     println!(
-        "densa demo: rendered {} frames of {}x{} in {:.2} s ({:.1} frames/s)",
+        "densa demo: synthetic room, {} frames of {}x{} ({:.2} s for the ground-truth cloud)",
         scene.len(),
         a.width,
         a.height,
-        render_secs,
-        scene.len() as f64 / render_secs.max(1e-9)
+        started.elapsed().as_secs_f64()
     );
     println!(
         "  {}  ground-truth trajectory (TUM)",
@@ -292,46 +297,86 @@ fn demo(a: &DemoArgs, quiet: bool) -> Result<()> {
         a.out.join("points_gt.ply").display(),
         cloud.points.len()
     );
-    println!("  {}", a.out.join("summary.json").display());
-    println!(
-        "  SLAM on this sequence arrives with the system (issue 5); no trajectory is estimated yet."
-    );
-    Ok(())
+    let mut slam_config = densa::config::SlamConfig::default();
+    slam_config.input.resize = densa::config::InputResize::None;
+    let dataset = SimDataset::new(scene, mode == SlamMode::Stereo);
+    run_and_report(&dataset, mode, slam_config, &a.out, backend, quiet)
 }
 
-fn run(a: &RunArgs) -> Result<()> {
+fn run(a: &RunArgs, backend: &str, quiet: bool) -> Result<()> {
+    use densa::config::{Preset, SlamConfig};
     let format: densa::io::DatasetFormat = a
         .format
         .parse()
         .with_context(|| format!("--format {}", a.format))?;
-    let dataset = densa::io::open_dataset(&a.dir, format, &densa::io::LoadOptions::default())
-        .with_context(|| format!("opening {}", a.dir.display()))?;
-    let k = dataset.intrinsics();
-    println!(
-        "{}: {} frames, intrinsics fx={:.3} fy={:.3} cx={:.3} cy={:.3}, stereo: {}, depth: {}, ground truth: {}",
-        dataset.name(),
-        dataset.len(),
-        k.fx,
-        k.fy,
-        k.cx,
-        k.cy,
-        dataset
-            .stereo()
-            .map(|s| format!("baseline {:.4} m", s.baseline_m))
-            .unwrap_or_else(|| "no".into()),
-        if dataset.has_depth() { "yes" } else { "no" },
-        if dataset.ground_truth().is_some() {
-            "yes"
-        } else {
-            "no"
+    let mode: SlamMode = a.mode.parse()?;
+    let preset = match &a.preset {
+        Some(p) => Preset::from_name(p)?,
+        None => match format {
+            densa::io::DatasetFormat::Tum => Preset::Tum,
+            densa::io::DatasetFormat::Euroc => Preset::Euroc,
+            densa::io::DatasetFormat::Kitti => Preset::Kitti,
+            densa::io::DatasetFormat::Folder => Preset::Droid,
         },
+    };
+    let mut config = match &a.config {
+        Some(path) => SlamConfig::from_toml_file(path, preset)?,
+        None => preset.config(),
+    };
+    if let Some(s) = a.stride {
+        config.input.stride = s;
+    }
+    if a.max_frames.is_some() {
+        config.input.max_frames = a.max_frames;
+    }
+    config.validate()?;
+    // The resize rule needs the source size: open once as is, then with the load options.
+    let probe = densa::io::open_dataset(&a.dir, format, &densa::io::LoadOptions::default())
+        .with_context(|| format!("opening {}", a.dir.display()))?;
+    let (w, h) = probe.image_size();
+    drop(probe);
+    let load = config.input.load_options(w, h);
+    let dataset = densa::io::open_dataset(&a.dir, format, &load)
+        .with_context(|| format!("opening {}", a.dir.display()))?;
+    run_and_report(dataset.as_ref(), mode, config, &a.out, backend, quiet)
+}
+
+fn run_and_report(
+    dataset: &dyn densa::io::Dataset,
+    mode: SlamMode,
+    config: densa::config::SlamConfig,
+    out: &std::path::Path,
+    backend: &str,
+    quiet: bool,
+) -> Result<()> {
+    let (w, h) = dataset.image_size();
+    tracing::info!(
+        frames = dataset.len(),
+        width = w,
+        height = h,
+        mode = mode.as_str(),
+        "running"
     );
-    bail!(
-        "`densa run --mode {}` is not built yet: the SLAM system arrives with issue 5 \
-         (the dataset above opened and was checked; nothing was written to {})",
-        a.mode,
-        a.out.display()
-    )
+    let bar = progress(dataset.len() as u64, quiet, "slam");
+    let options = RunOptions {
+        mode,
+        config,
+        tuning: SystemTuning::default(),
+        out: out.to_path_buf(),
+        backend: backend.to_string(),
+        adapter: None,
+    };
+    let (summary, _) = run_dataset(dataset, &options, |_| bar.inc(1))?;
+    bar.finish_and_clear();
+    print!("{}", summary.to_table());
+    println!("outputs in {}", out.display());
+    if summary.partial {
+        bail!(
+            "the run stopped early ({}); the trajectory so far was written and marked partial",
+            summary.stop_reason.as_deref().unwrap_or("unknown reason")
+        );
+    }
+    Ok(())
 }
 
 fn eval(a: &EvalArgs) -> Result<()> {
@@ -356,12 +401,42 @@ fn eval(a: &EvalArgs) -> Result<()> {
     Ok(())
 }
 
-fn bench(a: &BenchArgs) -> Result<()> {
+fn bench(a: &BenchArgs, backend: BackendRequest) -> Result<()> {
+    let gpu = backend != BackendRequest::Cpu;
     match a.what.as_str() {
-        "corr" | "ba" | "net" => bail!(
-            "`densa bench {}` is not built yet (corr: issue 3, ba: issue 4, net: issue 6)",
-            a.what
-        ),
+        "corr" => {
+            let options = densa::corr::bench::BenchOptions {
+                gpu,
+                repeats: a
+                    .repeats
+                    .unwrap_or(densa::corr::bench::BenchOptions::default().repeats),
+                ..densa::corr::bench::BenchOptions::default()
+            };
+            let report = densa::corr::bench::run(&options)?;
+            if a.json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                println!("{}", report.table());
+            }
+            Ok(())
+        }
+        "ba" => {
+            let options = densa::ba::bench::BaBenchOptions {
+                gpu,
+                repeats: a
+                    .repeats
+                    .unwrap_or(densa::ba::bench::BaBenchOptions::default().repeats),
+                ..densa::ba::bench::BaBenchOptions::default()
+            };
+            let report = densa::ba::bench::run(&options)?;
+            if a.json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                println!("{}", report.table());
+            }
+            Ok(())
+        }
+        "net" => bail!("`densa bench net` is not built yet (issue 6)"),
         other => bail!("unknown benchmark `{other}`: expected corr, ba or net"),
     }
 }

@@ -26,12 +26,14 @@
 //! - Optional 2x2 supersampling ([`SimConfig::supersample`], default on) for anti-aliasing.
 //! - Determinism: same config → bit-identical images (f64 per pixel, no shared state).
 
+pub mod dataset;
 pub mod noise;
 pub mod path;
 pub mod render;
 pub mod scene;
 pub mod texture;
 
+pub use dataset::SimDataset;
 pub use render::DepthMap;
 
 use crate::geometry::{Intrinsics, Se3};

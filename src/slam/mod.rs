@@ -1,0 +1,1034 @@
+//! The SLAM system (DROID-SLAM §3): tracking, keyframes, a windowed frontend, a global
+//! backend and a pose for every input frame, on the correlation ([`crate::corr`]) and dense BA
+//! ([`crate::ba`]) modules, driven by an [`UpdateOperator`].
+//!
+//! ## Data flow per input frame
+//! 1. **Features** at 1/`s` resolution ([`crate::features`]), luma at input resolution.
+//! 2. **Tracking** against the newest keyframe `r` (motion-only BA, depths fixed): for
+//!    [`SystemTuning::track_iters`] rounds, reproject `r`'s pixels with the current pose
+//!    estimate, sample the on-the-fly correlation there, ask the operator for targets and
+//!    weights, and take [`SystemTuning::track_ba_iters`] Gauss–Newton steps. The pose starts
+//!    from a constant-velocity prediction. Stereo adds the edge into the right image.
+//! 3. **Motion filter**: when the mean induced flow of `r`'s pixels exceeds
+//!    `filter.thresh_px` (grid pixels), the frame becomes a keyframe. Its inverse depth starts
+//!    from the sensor (RGB-D), else from `r`'s depths carried over.
+//! 4. **Frontend**: windowed BA over the last `frontend.window` keyframes, edges between
+//!    keyframes at most `frontend.radius` apart (both directions; plus each keyframe's stereo
+//!    edge), [`SystemTuning::frontend_iters`] update rounds of `ba.iterations` GN steps each.
+//!    The oldest keyframe of the window is fixed (the gauge).
+//! 5. **Backend** at the end: the same over all keyframes (on-the-fly correlation only), the
+//!    first keyframe fixed.
+//! 6. **Every frame's pose**: a non-keyframe keeps its tracked pose relative to its reference
+//!    keyframe, `cam_from_world = cam_from_ref · ref_from_world`, so it follows the
+//!    keyframe's refined pose (the trajectory filler).
+//!
+//! ## Tracking loss
+//! A frame whose tracking has too few confident pixels ([`SystemTuning::min_tracked_fraction`])
+//! or whose BA failed is marked lost: it keeps the predicted pose, is listed in the summary,
+//! and after [`SystemTuning::max_lost_frames`] lost frames in a row the run stops with the
+//! trajectory so far marked partial.
+
+pub mod output;
+
+use crate::Trajectory;
+use crate::ba::{self, BaConfig, Camera, DbaProblem, Edge as BaEdge, SensorDepth};
+use crate::config::SlamConfig;
+use crate::corr::{CorrConfig, CpuCorr, Edge as CorrEdge, FeatureMaps};
+use crate::features::{FeatureExtractor, FeatureMap};
+use crate::geometry::{Intrinsics, Se3};
+use crate::io::Frame;
+use crate::update::{
+    ClassicalConfig, ClassicalOperator, EdgeImages, Luma, UpdateInput, UpdateOperator,
+};
+use glam::{DVec2, DVec3};
+use image::RgbImage;
+use std::time::Instant;
+
+/// Which sensors a run uses.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SlamMode {
+    /// One camera; the trajectory is up to scale.
+    Mono,
+    /// A rectified stereo pair with a known baseline.
+    Stereo,
+    /// Colour plus registered metric depth (the BA's depth term).
+    Rgbd,
+    /// Monocular plus a depth-prior network (the networks issue).
+    Prior,
+}
+
+impl std::str::FromStr for SlamMode {
+    type Err = SlamError;
+    fn from_str(s: &str) -> Result<Self, SlamError> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "mono" | "monocular" => Ok(Self::Mono),
+            "stereo" => Ok(Self::Stereo),
+            "rgbd" | "rgb-d" => Ok(Self::Rgbd),
+            "prior" => Ok(Self::Prior),
+            _ => Err(SlamError::Input(format!(
+                "unknown mode `{s}`: expected mono, stereo, rgbd or prior"
+            ))),
+        }
+    }
+}
+
+impl SlamMode {
+    /// The lowercase name.
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Self::Mono => "mono",
+            Self::Stereo => "stereo",
+            Self::Rgbd => "rgbd",
+            Self::Prior => "prior",
+        }
+    }
+}
+
+/// Errors of the SLAM system.
+#[derive(Debug, thiserror::Error)]
+pub enum SlamError {
+    /// The input does not fit the mode or the configuration (names what is missing).
+    #[error("slam input: {0}")]
+    Input(String),
+    /// A feature extraction error.
+    #[error(transparent)]
+    Features(#[from] crate::features::FeatureError),
+    /// A correlation error.
+    #[error(transparent)]
+    Corr(#[from] crate::corr::CorrError),
+    /// A bundle adjustment input error.
+    #[error(transparent)]
+    Ba(#[from] crate::ba::BaError),
+    /// An update operator error.
+    #[error(transparent)]
+    Update(#[from] crate::update::UpdateError),
+    /// The mode is not available yet.
+    #[error("mode `{0}` is not available yet: it needs the depth-prior networks (issue 6)")]
+    Unavailable(&'static str),
+}
+
+/// Engine settings that DROID-SLAM does not have (they replace its learned operator's
+/// internals); documented defaults.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SystemTuning {
+    /// Update rounds when tracking a frame (default [`DEFAULT_TRACK_ITERS`]).
+    pub track_iters: usize,
+    /// Gauss–Newton steps per tracking round (default [`DEFAULT_TRACK_BA_ITERS`]).
+    pub track_ba_iters: usize,
+    /// Update rounds of the frontend per new keyframe (default [`DEFAULT_FRONTEND_ITERS`]).
+    pub frontend_iters: usize,
+    /// Most keyframes the frontend optimises per new keyframe; the smaller of this and
+    /// `frontend.window` is used (default [`DEFAULT_FRONTEND_WINDOW`]).
+    pub frontend_window: usize,
+    /// Update rounds of the final global BA (default [`DEFAULT_BACKEND_ITERS`]).
+    pub backend_iters: usize,
+    /// Fraction of confident pixels below which tracking is lost (default
+    /// [`DEFAULT_MIN_TRACKED_FRACTION`]).
+    pub min_tracked_fraction: f64,
+    /// Weight above which a pixel counts as confident (default [`DEFAULT_CONFIDENT_WEIGHT`]).
+    pub confident_weight: f32,
+    /// Lost frames in a row that end the run (default [`DEFAULT_MAX_LOST_FRAMES`]).
+    pub max_lost_frames: usize,
+    /// Huber threshold of every BA, grid pixels (default [`DEFAULT_HUBER_PX`]).
+    pub huber_px: f64,
+    /// The weight-free operator's settings.
+    pub operator: ClassicalConfig,
+}
+
+/// Default Huber threshold, grid pixels: the weight-free targets have a median error near
+/// 0.03 grid px and a heavy tail at depth edges.
+pub const DEFAULT_HUBER_PX: f64 = 0.1;
+
+/// Default tracking rounds.
+pub const DEFAULT_TRACK_ITERS: usize = 4;
+/// Default GN steps per tracking round.
+pub const DEFAULT_TRACK_BA_ITERS: usize = 2;
+/// Default frontend rounds per keyframe.
+pub const DEFAULT_FRONTEND_ITERS: usize = 4;
+/// Default frontend window cap (keyframes): the weight-free operator's cost per edge is
+/// CPU-bound, and DROID's 25 makes the frontend dominate the run time.
+pub const DEFAULT_FRONTEND_WINDOW: usize = 8;
+/// Default backend rounds.
+pub const DEFAULT_BACKEND_ITERS: usize = 6;
+/// Default confident fraction for tracking.
+pub const DEFAULT_MIN_TRACKED_FRACTION: f64 = 0.05;
+/// Default confident weight.
+pub const DEFAULT_CONFIDENT_WEIGHT: f32 = 0.1;
+/// Default lost frames in a row before the run stops.
+pub const DEFAULT_MAX_LOST_FRAMES: usize = 10;
+/// Inverse depth given to pixels without any depth information (1/m).
+const DEFAULT_DISP: f64 = 0.5;
+
+impl Default for SystemTuning {
+    fn default() -> Self {
+        Self {
+            track_iters: DEFAULT_TRACK_ITERS,
+            track_ba_iters: DEFAULT_TRACK_BA_ITERS,
+            frontend_iters: DEFAULT_FRONTEND_ITERS,
+            frontend_window: DEFAULT_FRONTEND_WINDOW,
+            backend_iters: DEFAULT_BACKEND_ITERS,
+            min_tracked_fraction: DEFAULT_MIN_TRACKED_FRACTION,
+            confident_weight: DEFAULT_CONFIDENT_WEIGHT,
+            max_lost_frames: DEFAULT_MAX_LOST_FRAMES,
+            huber_px: DEFAULT_HUBER_PX,
+            operator: ClassicalConfig::default(),
+        }
+    }
+}
+
+/// Seconds spent per stage.
+#[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
+pub struct StageSecs {
+    /// Feature extraction.
+    pub features: f64,
+    /// Tracking (correlation, operator and motion-only BA of every frame).
+    pub tracking: f64,
+    /// Frontend windowed BA.
+    pub frontend: f64,
+    /// Final global BA.
+    pub backend: f64,
+}
+
+/// One processed frame.
+#[derive(Clone, Debug, PartialEq)]
+struct FrameRecord {
+    tstamp_secs: f64,
+    reference: usize,
+    cam_from_ref: Se3,
+    lost: bool,
+}
+
+/// Per-frame data the system keeps for a keyframe.
+struct FrameData {
+    tstamp_secs: f64,
+    luma: Luma,
+    features: FeatureMap,
+    right: Option<(Luma, FeatureMap)>,
+    sensor_disp: Option<Vec<f64>>,
+    color: RgbImage,
+}
+
+struct Keyframe {
+    data: FrameData,
+    cam_from_world: Se3,
+    disp: Vec<f64>,
+    /// Cells whose inverse depth is measured (sensor) or estimated by BA, not filled in.
+    known: Vec<bool>,
+}
+
+/// What a finished (or stopped) run returns.
+#[derive(Clone, Debug)]
+pub struct SlamResult {
+    /// `world_from_cam` of every processed input frame.
+    pub trajectory: Trajectory,
+    /// `world_from_cam` of the keyframes.
+    pub keyframes: Trajectory,
+    /// Input frame indices of the frames marked lost.
+    pub lost_frames: Vec<usize>,
+    /// Coloured world points from the keyframe depths, filtered by multi-view consistency.
+    pub points: crate::io::ply::PointCloud,
+    /// Seconds per stage.
+    pub stages: StageSecs,
+    /// Frames processed.
+    pub frames: usize,
+}
+
+/// The SLAM engine: feed frames with [`Slam::track`], then call [`Slam::finish`].
+pub struct Slam {
+    config: SlamConfig,
+    tuning: SystemTuning,
+    mode: SlamMode,
+    stride: usize,
+    grid_k: Intrinsics,
+    gw: usize,
+    gh: usize,
+    extractor: FeatureExtractor,
+    operator: Box<dyn UpdateOperator>,
+    corr: CpuCorr,
+    corr_config: CorrConfig,
+    rig: Option<Se3>,
+    keyframes: Vec<Keyframe>,
+    records: Vec<FrameRecord>,
+    last_cam_from_world: Option<Se3>,
+    velocity: Se3,
+    lost_in_row: usize,
+    stages: StageSecs,
+    stopped: Option<String>,
+}
+
+fn secs_since(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64()
+}
+
+impl Slam {
+    /// A system for frames of `image_size` with `intrinsics` (input resolution). `rig` is the
+    /// stereo `right_from_left` (needed by the stereo mode).
+    pub fn new(
+        config: SlamConfig,
+        tuning: SystemTuning,
+        mode: SlamMode,
+        intrinsics: Intrinsics,
+        image_size: (u32, u32),
+        rig: Option<Se3>,
+    ) -> Result<Self, SlamError> {
+        if mode == SlamMode::Prior {
+            return Err(SlamError::Unavailable("prior"));
+        }
+        if mode == SlamMode::Stereo && rig.is_none() {
+            return Err(SlamError::Input(
+                "stereo mode needs a dataset with a stereo rig (right images and a baseline)"
+                    .into(),
+            ));
+        }
+        let extractor = FeatureExtractor::new(&config.features)?;
+        let stride = config.features.stride as usize;
+        let (gw, gh) = crate::features::grid_size(image_size.0, image_size.1, stride as u32);
+        if gw < 4 || gh < 4 {
+            return Err(SlamError::Input(format!(
+                "images of {}x{} give a {gw}x{gh} grid at stride {stride}; need at least 4x4",
+                image_size.0, image_size.1
+            )));
+        }
+        let s = 1.0 / stride as f64;
+        let grid_k = intrinsics.scaled(s, s);
+        let corr_config = CorrConfig {
+            levels: config.corr.levels,
+            radius: config.corr.radius,
+        };
+        Ok(Self {
+            operator: Box::new(ClassicalOperator::new(tuning.operator)?),
+            corr: CpuCorr::new(corr_config)?,
+            corr_config,
+            config,
+            tuning,
+            mode,
+            stride,
+            grid_k,
+            gw,
+            gh,
+            extractor,
+            rig: if mode == SlamMode::Stereo { rig } else { None },
+            keyframes: Vec::new(),
+            records: Vec::new(),
+            last_cam_from_world: None,
+            velocity: Se3::IDENTITY,
+            lost_in_row: 0,
+            stages: StageSecs::default(),
+            stopped: None,
+        })
+    }
+
+    /// Why the run stopped early, if it did.
+    pub fn stopped(&self) -> Option<&str> {
+        self.stopped.as_deref()
+    }
+
+    /// Number of keyframes so far.
+    pub fn num_keyframes(&self) -> usize {
+        self.keyframes.len()
+    }
+
+    fn prepare(&mut self, frame: &Frame) -> Result<FrameData, SlamError> {
+        let t = Instant::now();
+        let luma = Luma::from_rgb(&frame.image);
+        let features = self
+            .extractor
+            .extract_luma(luma.width, luma.height, &luma.data)?;
+        let right = match (self.mode, &frame.right) {
+            (SlamMode::Stereo, Some(img)) => {
+                let l = Luma::from_rgb(img);
+                let f = self.extractor.extract_luma(l.width, l.height, &l.data)?;
+                Some((l, f))
+            }
+            (SlamMode::Stereo, None) => {
+                return Err(SlamError::Input(format!(
+                    "frame {}: stereo mode needs the right image",
+                    frame.index
+                )));
+            }
+            _ => None,
+        };
+        let sensor_disp = match (self.mode, &frame.depth_m) {
+            (SlamMode::Rgbd, Some(d)) => Some(self.grid_disp(d)),
+            (SlamMode::Rgbd, None) => {
+                return Err(SlamError::Input(format!(
+                    "frame {}: rgbd mode needs a depth image",
+                    frame.index
+                )));
+            }
+            _ => None,
+        };
+        self.stages.features += secs_since(t);
+        Ok(FrameData {
+            tstamp_secs: frame.tstamp_secs,
+            luma,
+            features,
+            right,
+            sensor_disp,
+            color: image::imageops::thumbnail(&frame.image, self.gw as u32, self.gh as u32),
+        })
+    }
+
+    /// Inverse depth per grid cell: the median of the cell's valid depths (0 = none).
+    fn grid_disp(&self, depth: &crate::io::DepthMap) -> Vec<f64> {
+        let s = self.stride;
+        let mut out = vec![0.0; self.gw * self.gh];
+        let mut vals = Vec::with_capacity(s * s);
+        for gy in 0..self.gh {
+            for gx in 0..self.gw {
+                vals.clear();
+                for y in gy * s..(gy * s + s).min(depth.height as usize) {
+                    for x in gx * s..(gx * s + s).min(depth.width as usize) {
+                        let d = depth.data[y * depth.width as usize + x];
+                        if d.is_finite() && d > 0.0 {
+                            vals.push(d);
+                        }
+                    }
+                }
+                // Cells that straddle a depth edge or have holes are left to the BA.
+                if vals.len() * 2 > s * s {
+                    vals.sort_by(f32::total_cmp);
+                    let med = vals[vals.len() / 2] as f64;
+                    let (lo, hi) = (vals[0] as f64, vals[vals.len() - 1] as f64);
+                    if hi - lo < 0.1 * med {
+                        out[gy * self.gw + gx] = 1.0 / med;
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    /// Processes one input frame.
+    pub fn track(&mut self, frame: &Frame) -> Result<(), SlamError> {
+        if self.stopped.is_some() {
+            return Ok(());
+        }
+        let data = self.prepare(frame)?;
+        if self.keyframes.is_empty() {
+            let (disp, known) = self.initial_disp(&data, None);
+            self.keyframes.push(Keyframe {
+                data,
+                cam_from_world: Se3::IDENTITY,
+                disp,
+                known,
+            });
+            self.records.push(FrameRecord {
+                tstamp_secs: frame.tstamp_secs,
+                reference: 0,
+                cam_from_ref: Se3::IDENTITY,
+                lost: false,
+            });
+            self.last_cam_from_world = Some(Se3::IDENTITY);
+            if self.rig.is_some() {
+                // Stereo: the first keyframe's depth comes from its own stereo edge.
+                let t = Instant::now();
+                self.window_ba(0, 1, 0, 1, self.tuning.frontend_iters)?;
+                self.stages.frontend += secs_since(t);
+            }
+            return Ok(());
+        }
+        let t = Instant::now();
+        let r = self.keyframes.len() - 1;
+        let last = self.last_cam_from_world.unwrap_or(Se3::IDENTITY);
+        let predicted = self.velocity * last;
+        let (pose, flow, tracked_fraction, ok) = self.track_against(r, &data, predicted)?;
+        self.stages.tracking += secs_since(t);
+        let lost = !ok || tracked_fraction < self.tuning.min_tracked_fraction;
+        let pose = if lost { predicted } else { pose };
+        if lost {
+            self.lost_in_row += 1;
+            tracing::warn!(
+                frame = frame.index,
+                tracked_fraction,
+                "tracking lost for this frame; it keeps the predicted pose"
+            );
+            if self.lost_in_row >= self.tuning.max_lost_frames {
+                self.stopped = Some(format!(
+                    "tracking lost for {} frames in a row at frame {}",
+                    self.lost_in_row, frame.index
+                ));
+            }
+        } else {
+            self.lost_in_row = 0;
+        }
+        self.velocity = pose * last.inverse();
+        self.last_cam_from_world = Some(pose);
+        let ref_pose = self.keyframes[r].cam_from_world;
+        let is_keyframe = !lost && flow > self.config.filter.thresh_px;
+        if is_keyframe {
+            let (disp, known) = self.initial_disp(&data, Some((r, pose)));
+            self.keyframes.push(Keyframe {
+                data,
+                cam_from_world: pose,
+                disp,
+                known,
+            });
+            let k = self.keyframes.len() - 1;
+            self.records.push(FrameRecord {
+                tstamp_secs: frame.tstamp_secs,
+                reference: k,
+                cam_from_ref: Se3::IDENTITY,
+                lost,
+            });
+            let t = Instant::now();
+            self.frontend()?;
+            self.stages.frontend += secs_since(t);
+            // The newest keyframe moved in the frontend: continue from there.
+            self.last_cam_from_world = Some(self.keyframes[k].cam_from_world);
+        } else {
+            self.records.push(FrameRecord {
+                tstamp_secs: frame.tstamp_secs,
+                reference: r,
+                cam_from_ref: pose * ref_pose.inverse(),
+                lost,
+            });
+        }
+        Ok(())
+    }
+
+    /// Initial inverse depths of a new keyframe: the sensor's where valid, else the previous
+    /// keyframe's carried over (its median for the first keyframe without depth); the mask
+    /// says which cells are not filled in.
+    fn initial_disp(
+        &self,
+        data: &FrameData,
+        previous: Option<(usize, Se3)>,
+    ) -> (Vec<f64>, Vec<bool>) {
+        let n = self.gw * self.gh;
+        let mut disp = vec![0.0f64; n];
+        if let Some((r, pose)) = previous {
+            let kf = &self.keyframes[r];
+            let j_from_i = pose * kf.cam_from_world.inverse();
+            for y in 0..self.gh {
+                for x in 0..self.gw {
+                    let d = kf.disp[y * self.gw + x];
+                    let p = self.grid_k.iproj(DVec2::new(x as f64, y as f64), d);
+                    let q = j_from_i.act_homogeneous(p);
+                    if q.z <= 0.0 {
+                        continue;
+                    }
+                    let uv = self.grid_k.proj(q.truncate(), None);
+                    let (u, v) = (uv.x.round(), uv.y.round());
+                    if u < 0.0 || v < 0.0 || u >= self.gw as f64 || v >= self.gh as f64 {
+                        continue;
+                    }
+                    let k = v as usize * self.gw + u as usize;
+                    let dj = q.w / q.z;
+                    disp[k] = disp[k].max(dj);
+                }
+            }
+        }
+        let mut known: Vec<bool> = disp.iter().map(|d| *d > 0.0).collect();
+        let filled: Vec<f64> = disp.iter().copied().filter(|d| *d > 0.0).collect();
+        let median = if filled.is_empty() {
+            DEFAULT_DISP
+        } else {
+            let mut f = filled;
+            f.sort_by(f64::total_cmp);
+            f[f.len() / 2]
+        };
+        for d in disp.iter_mut() {
+            if *d <= 0.0 {
+                *d = median;
+            }
+        }
+        if let Some(sensor) = &data.sensor_disp {
+            for ((d, s), k) in disp.iter_mut().zip(sensor).zip(known.iter_mut()) {
+                // With a sensor, only measured cells count as known.
+                *k = *s > 0.0;
+                if *s > 0.0 {
+                    *d = *s;
+                }
+            }
+        }
+        if previous.is_none() && data.sensor_disp.is_none() {
+            // The very first keyframe without depth: everything is a guess, but tracking
+            // needs pixels, so all of them take part.
+            known.iter_mut().for_each(|k| *k = true);
+        }
+        (disp, known)
+    }
+
+    /// Reprojects the pixels of keyframe `i` into a camera at `target_cam_from_world`.
+    fn reproject(
+        &self,
+        i: usize,
+        target_cam_from_world: &Se3,
+        coords: &mut [f32],
+        valid: &mut [bool],
+    ) {
+        let kf = &self.keyframes[i];
+        let j_from_i = *target_cam_from_world * kf.cam_from_world.inverse();
+        for y in 0..self.gh {
+            for x in 0..self.gw {
+                let k = y * self.gw + x;
+                let p = self
+                    .grid_k
+                    .iproj(DVec2::new(x as f64, y as f64), kf.disp[k]);
+                let q = j_from_i.act_homogeneous(p);
+                let ok = q.z > ba::problem::DROID_MIN_DEPTH_RATIO;
+                let uv = if ok {
+                    self.grid_k.proj(q.truncate(), None)
+                } else {
+                    DVec2::new(x as f64, y as f64)
+                };
+                coords[2 * k] = uv.x as f32;
+                coords[2 * k + 1] = uv.y as f32;
+                valid[k] = ok && uv.is_finite();
+            }
+        }
+    }
+
+    /// Motion-only tracking of `data` against keyframe `r`; returns the pose, the mean
+    /// induced flow (grid px), the confident fraction and whether the BA stayed healthy.
+    fn track_against(
+        &mut self,
+        r: usize,
+        data: &FrameData,
+        predicted: Se3,
+    ) -> Result<(Se3, f64, f64, bool), SlamError> {
+        let hw = self.gw * self.gh;
+        let kf_pose = self.keyframes[r].cam_from_world;
+        let mut pose = predicted;
+        let stereo = self.rig.is_some() && data.right.is_some();
+        let n_edges = if stereo { 2 } else { 1 };
+        let d = self.extractor.config().dim;
+        // Feature maps [kf, frame, (frame right)].
+        let mut fdata = Vec::with_capacity((2 + stereo as usize) * hw * d);
+        fdata.extend_from_slice(&self.keyframes[r].data.features.data);
+        fdata.extend_from_slice(&data.features.data);
+        if let (true, Some((_, rf))) = (stereo, &data.right) {
+            fdata.extend_from_slice(&rf.data);
+        }
+        let frames = 2 + stereo as usize;
+        let fmaps = FeatureMaps::new(&fdata, frames, self.gh, self.gw, d)?;
+        let corr_edges: Vec<CorrEdge> = (0..n_edges).map(|e| CorrEdge::new(0, 1 + e)).collect();
+        let mut coords = vec![0.0f32; n_edges * hw * 2];
+        let mut valid = vec![false; n_edges * hw];
+        let c = self.corr_config.channels();
+        let mut corr = vec![0.0f32; n_edges * hw * c];
+        let mut ok = true;
+        let mut tracked = 0.0;
+        let ba_config = BaConfig {
+            iterations: self.tuning.track_ba_iters,
+            ..self.ba_config()
+        };
+        for _ in 0..self.tuning.track_iters {
+            let (c0, c1) = coords.split_at_mut(hw * 2);
+            let (v0, v1) = valid.split_at_mut(hw);
+            self.reproject(r, &pose, c0, v0);
+            if stereo && let Some(rig) = self.rig {
+                self.reproject(r, &(rig * pose), c1, v1);
+            }
+            self.corr
+                .lookup_alt_into(&fmaps, &corr_edges, &coords, &mut corr)?;
+            let kf_luma = &self.keyframes[r].data.luma;
+            let mut images = vec![EdgeImages {
+                source: kf_luma,
+                target: &data.luma,
+            }];
+            if let (true, Some((rl, _))) = (stereo, &data.right) {
+                images.push(EdgeImages {
+                    source: kf_luma,
+                    target: rl,
+                });
+            }
+            let out = self.operator.update(&UpdateInput {
+                edges: n_edges,
+                height: self.gh,
+                width: self.gw,
+                corr_config: self.corr_config,
+                feature_dim: d,
+                corr: &corr,
+                coords: &coords,
+                valid: &valid,
+                stride: self.stride,
+                images: Some(&images),
+            })?;
+            let mut out = out;
+            for e in 0..n_edges {
+                for (k, known) in self.keyframes[r].known.iter().enumerate() {
+                    if !known {
+                        out.weight[2 * (e * hw + k)] = 0.0;
+                        out.weight[2 * (e * hw + k) + 1] = 0.0;
+                    }
+                }
+            }
+            let confident = out
+                .weight
+                .iter()
+                .step_by(2)
+                .take(hw)
+                .filter(|w| **w > self.tuning.confident_weight)
+                .count();
+            tracked = confident as f64 / hw as f64;
+            let mut edges = vec![BaEdge::new(0, 1)];
+            if stereo {
+                edges.push(BaEdge::right(0, 1));
+            }
+            let mut problem = DbaProblem {
+                intrinsics: self.grid_k,
+                width: self.gw,
+                height: self.gh,
+                cam_from_world: vec![kf_pose, pose],
+                disps: [self.keyframes[r].disp.clone(), vec![DEFAULT_DISP; hw]].concat(),
+                edges,
+                targets: coords
+                    .iter()
+                    .zip(&out.delta)
+                    .map(|(c, d)| (*c + *d) as f64)
+                    .collect(),
+                weights: out.weight.iter().map(|w| *w as f64).collect(),
+                eta: vec![0.0; 2 * hw],
+                fixed_poses: vec![true, false],
+                fix_depths: true,
+                pixel_mask: None,
+                sensor: None,
+                right_from_left: self.rig,
+            };
+            let report = ba::solve(&mut problem, &ba_config)?;
+            if !report.status.is_ok() {
+                ok = false;
+                break;
+            }
+            pose = problem.cam_from_world[1];
+            tracing::trace!(
+                initial_cost = report.initial_cost,
+                final_cost = report.final_cost,
+                tracked,
+                "tracking round"
+            );
+        }
+        // Mean induced flow of the keyframe's pixels (the motion filter's measure).
+        let (c0, _) = coords.split_at_mut(hw * 2);
+        let (v0, _) = valid.split_at_mut(hw);
+        self.reproject(r, &pose, c0, v0);
+        let mut sum = 0.0;
+        let mut n = 0usize;
+        for y in 0..self.gh {
+            for x in 0..self.gw {
+                let k = y * self.gw + x;
+                if v0[k] {
+                    let dx = c0[2 * k] as f64 - x as f64;
+                    let dy = c0[2 * k + 1] as f64 - y as f64;
+                    sum += (dx * dx + dy * dy).sqrt();
+                    n += 1;
+                }
+            }
+        }
+        let flow = if n > 0 { sum / n as f64 } else { 0.0 };
+        Ok((pose, flow, tracked, ok))
+    }
+
+    fn ba_config(&self) -> BaConfig {
+        BaConfig {
+            iterations: self.config.ba.iterations,
+            lm: self.config.ba.lm,
+            ep: self.config.ba.ep,
+            min_disp: self.config.ba.min_disp,
+            huber_px: Some(self.tuning.huber_px),
+            ..BaConfig::default()
+        }
+    }
+
+    /// Windowed BA over the last keyframes.
+    fn frontend(&mut self) -> Result<(), SlamError> {
+        let n = self.keyframes.len();
+        if n < 2 && self.rig.is_none() {
+            return Ok(());
+        }
+        let window = self
+            .config
+            .frontend
+            .window
+            .min(self.tuning.frontend_window)
+            .max(2);
+        let start = n.saturating_sub(window);
+        self.window_ba(
+            start,
+            n,
+            self.config.frontend.radius,
+            1,
+            self.tuning.frontend_iters,
+        )
+    }
+
+    /// Update rounds over keyframes `start..end` with edges up to `radius` apart; the first
+    /// `fixed` keyframes of the range are held fixed.
+    fn window_ba(
+        &mut self,
+        start: usize,
+        end: usize,
+        radius: usize,
+        fixed: usize,
+        rounds: usize,
+    ) -> Result<(), SlamError> {
+        let m = end - start;
+        let hw = self.gw * self.gh;
+        let d = self.extractor.config().dim;
+        let stereo = self.rig.is_some();
+        // Local frame slots: keyframe a → a, its right image → m + a.
+        let mut edges: Vec<BaEdge> = Vec::new();
+        for a in 0..m {
+            for b in 0..m {
+                if a != b && a.abs_diff(b) <= radius.max(1) {
+                    edges.push(BaEdge::new(a, b));
+                }
+            }
+            if stereo {
+                edges.push(BaEdge::right(a, a));
+            }
+        }
+        edges.sort();
+        if edges.is_empty() {
+            return Ok(());
+        }
+        let frames = if stereo { 2 * m } else { m };
+        let mut fdata = Vec::with_capacity(frames * hw * d);
+        for a in 0..m {
+            fdata.extend_from_slice(&self.keyframes[start + a].data.features.data);
+        }
+        if stereo {
+            for a in 0..m {
+                let Some((_, rf)) = &self.keyframes[start + a].data.right else {
+                    return Err(SlamError::Input(
+                        "stereo keyframe without a right image".into(),
+                    ));
+                };
+                fdata.extend_from_slice(&rf.data);
+            }
+        }
+        let fmaps = FeatureMaps::new(&fdata, frames, self.gh, self.gw, d)?;
+        let corr_edges: Vec<CorrEdge> = edges
+            .iter()
+            .map(|e| match e.target_camera {
+                Camera::Left => CorrEdge::new(e.source, e.target),
+                Camera::Right => CorrEdge::new(e.source, m + e.target),
+            })
+            .collect();
+        let ne = edges.len();
+        let c = self.corr_config.channels();
+        let mut coords = vec![0.0f32; ne * hw * 2];
+        let mut valid = vec![false; ne * hw];
+        let mut corr = vec![0.0f32; ne * hw * c];
+        let sensor = if self.mode == SlamMode::Rgbd {
+            Some(SensorDepth {
+                disps: (start..end)
+                    .flat_map(|k| {
+                        self.keyframes[k]
+                            .data
+                            .sensor_disp
+                            .clone()
+                            .unwrap_or_else(|| vec![0.0; hw])
+                    })
+                    .collect(),
+                alpha: self.config.ba.alpha_depth,
+            })
+        } else {
+            None
+        };
+        let ba_config = self.ba_config();
+        for _ in 0..rounds {
+            for (e, edge) in edges.iter().enumerate() {
+                let target_pose = match edge.target_camera {
+                    Camera::Left => self.keyframes[start + edge.target].cam_from_world,
+                    Camera::Right => {
+                        self.rig.unwrap_or(Se3::IDENTITY)
+                            * self.keyframes[start + edge.target].cam_from_world
+                    }
+                };
+                let (cs, vs) = (
+                    &mut coords[e * hw * 2..(e + 1) * hw * 2],
+                    &mut valid[e * hw..(e + 1) * hw],
+                );
+                self.reproject(start + edge.source, &target_pose, cs, vs);
+            }
+            self.corr
+                .lookup_alt_into(&fmaps, &corr_edges, &coords, &mut corr)?;
+            let images: Vec<EdgeImages> = edges
+                .iter()
+                .map(|e| EdgeImages {
+                    source: &self.keyframes[start + e.source].data.luma,
+                    target: match (
+                        e.target_camera,
+                        &self.keyframes[start + e.target].data.right,
+                    ) {
+                        (Camera::Right, Some((rl, _))) => rl,
+                        _ => &self.keyframes[start + e.target].data.luma,
+                    },
+                })
+                .collect();
+            let out = self.operator.update(&UpdateInput {
+                edges: ne,
+                height: self.gh,
+                width: self.gw,
+                corr_config: self.corr_config,
+                feature_dim: d,
+                corr: &corr,
+                coords: &coords,
+                valid: &valid,
+                stride: self.stride,
+                images: Some(&images),
+            })?;
+            // η per frame: the operator's damping averaged over the edges leaving it.
+            let mut eta = vec![0.0f64; m * hw];
+            let mut count = vec![0usize; m];
+            for (e, edge) in edges.iter().enumerate() {
+                count[edge.source] += 1;
+                for k in 0..hw {
+                    eta[edge.source * hw + k] += out.eta[e * hw + k] as f64;
+                }
+            }
+            for a in 0..m {
+                if count[a] > 0 {
+                    for v in &mut eta[a * hw..(a + 1) * hw] {
+                        *v /= count[a] as f64;
+                    }
+                }
+            }
+            let mut problem = DbaProblem {
+                intrinsics: self.grid_k,
+                width: self.gw,
+                height: self.gh,
+                cam_from_world: (start..end)
+                    .map(|k| self.keyframes[k].cam_from_world)
+                    .collect(),
+                disps: (start..end)
+                    .flat_map(|k| self.keyframes[k].disp.iter().copied())
+                    .collect(),
+                edges: edges.clone(),
+                targets: coords
+                    .iter()
+                    .zip(&out.delta)
+                    .map(|(c, d)| (*c + *d) as f64)
+                    .collect(),
+                weights: out.weight.iter().map(|w| *w as f64).collect(),
+                eta,
+                fixed_poses: (0..m).map(|a| a < fixed).collect(),
+                fix_depths: false,
+                pixel_mask: None,
+                sensor: sensor.clone(),
+                right_from_left: self.rig,
+            };
+            let report = ba::solve(&mut problem, &ba_config)?;
+            if !report.status.is_ok() {
+                tracing::warn!(status = ?report.status, "window BA failed; keeping the last estimate");
+            }
+            for a in 0..m {
+                let kf = &mut self.keyframes[start + a];
+                kf.cam_from_world = problem.cam_from_world[a];
+                kf.disp
+                    .copy_from_slice(&problem.disps[a * hw..(a + 1) * hw]);
+            }
+            // Depths are now estimated by BA wherever an edge saw them.
+            if self.mode != SlamMode::Rgbd {
+                for a in 0..m {
+                    self.keyframes[start + a]
+                        .known
+                        .iter_mut()
+                        .for_each(|k| *k = true);
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Runs the backend and returns every frame's pose, the keyframes and the point cloud.
+    pub fn finish(mut self) -> Result<SlamResult, SlamError> {
+        let t = Instant::now();
+        let n = self.keyframes.len();
+        if n >= 2 && self.tuning.backend_iters > 0 {
+            self.window_ba(
+                0,
+                n,
+                self.config.backend.radius,
+                1,
+                self.tuning.backend_iters,
+            )?;
+        }
+        self.stages.backend += secs_since(t);
+        let mut trajectory = Trajectory::new();
+        let mut lost_frames = Vec::new();
+        let mut last_stamp = f64::NEG_INFINITY;
+        for (idx, rec) in self.records.iter().enumerate() {
+            if rec.tstamp_secs <= last_stamp {
+                continue;
+            }
+            last_stamp = rec.tstamp_secs;
+            let cam_from_world = rec.cam_from_ref * self.keyframes[rec.reference].cam_from_world;
+            trajectory.push(rec.tstamp_secs, cam_from_world.inverse());
+            if rec.lost {
+                lost_frames.push(idx);
+            }
+        }
+        let mut keyframes = Trajectory::new();
+        for kf in &self.keyframes {
+            keyframes.push(kf.data.tstamp_secs, kf.cam_from_world.inverse());
+        }
+        let points = self.point_cloud();
+        Ok(SlamResult {
+            frames: self.records.len(),
+            trajectory,
+            keyframes,
+            lost_frames,
+            points,
+            stages: self.stages,
+        })
+    }
+
+    /// Keyframe points kept where a neighbouring keyframe's depth agrees (within
+    /// [`POINT_CONSISTENCY`] relative) at the reprojection.
+    fn point_cloud(&self) -> crate::io::ply::PointCloud {
+        let mut cloud = crate::io::ply::PointCloud::default();
+        let n = self.keyframes.len();
+        for (i, kf) in self.keyframes.iter().enumerate() {
+            let world_from_i = kf.cam_from_world.inverse();
+            let neighbours: Vec<usize> = [i.wrapping_sub(1), i + 1]
+                .into_iter()
+                .filter(|&j| j < n)
+                .collect();
+            for y in 0..self.gh {
+                for x in 0..self.gw {
+                    let k = y * self.gw + x;
+                    let d = kf.disp[k];
+                    if d <= 0.0 {
+                        continue;
+                    }
+                    let p_i =
+                        self.grid_k
+                            .backproject(DVec2::new(x as f64, y as f64), d, None, None);
+                    let p_w = world_from_i.act(p_i);
+                    let consistent = neighbours.is_empty()
+                        || neighbours.iter().any(|&j| self.depth_agrees(j, p_w));
+                    if consistent {
+                        cloud.points.push(p_w.as_vec3().to_array());
+                        let c = kf.data.color.get_pixel(x as u32, y as u32);
+                        cloud.colors.push([c[0], c[1], c[2]]);
+                    }
+                }
+            }
+        }
+        cloud
+    }
+
+    fn depth_agrees(&self, j: usize, p_w: DVec3) -> bool {
+        let kf = &self.keyframes[j];
+        let q = kf.cam_from_world.act(p_w);
+        if q.z <= 0.0 {
+            return false;
+        }
+        let uv = self.grid_k.proj(q, None);
+        let (u, v) = (uv.x.round(), uv.y.round());
+        if u < 0.0 || v < 0.0 || u >= self.gw as f64 || v >= self.gh as f64 {
+            return false;
+        }
+        let d = kf.disp[v as usize * self.gw + u as usize];
+        d > 0.0 && ((1.0 / d) - q.z).abs() < POINT_CONSISTENCY * q.z
+    }
+}
+
+/// Relative depth agreement for a point to enter the point cloud.
+pub const POINT_CONSISTENCY: f64 = 0.05;

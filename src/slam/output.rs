@@ -1,0 +1,280 @@
+//! Running a whole dataset and writing its outputs (`densa run`, `densa demo`).
+//!
+//! `OUT/trajectory.tum` (every processed frame, `world_from_cam`), `OUT/keyframes.tum`,
+//! `OUT/points.ply` and `OUT/summary.json`, each written atomically. When a frame fails
+//! midway the system still finishes on the frames so far, writes every output, and marks the
+//! summary `"partial": true` with the reason.
+
+use super::{Slam, SlamError, SlamMode, SlamResult, StageSecs, SystemTuning};
+use crate::config::SlamConfig;
+use crate::eval::{Alignment, EvalOptions, evaluate};
+use crate::io::Dataset;
+use std::path::Path;
+use std::time::Instant;
+
+/// ATE figures in the summary when the dataset has ground truth.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct AccuracySummary {
+    /// Alignment used (`sim3` for mono, else `se3`).
+    pub alignment: Alignment,
+    /// Matched poses.
+    pub matched: usize,
+    /// ATE RMSE, metres.
+    pub ate_rmse_m: f64,
+    /// Rotation error RMSE after alignment, degrees.
+    pub rotation_rmse_deg: f64,
+    /// RPE translation RMSE over one frame, metres.
+    pub rpe_trans_rmse_m: f64,
+    /// Scale of the Sim3 alignment (1 for SE3).
+    pub scale: f64,
+}
+
+/// `summary.json`.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct RunSummary {
+    /// Dataset name.
+    pub dataset: String,
+    /// Sensor mode.
+    pub mode: SlamMode,
+    /// Frames read.
+    pub frames: usize,
+    /// Keyframes at the end.
+    pub keyframes: usize,
+    /// Frames tracked (not lost).
+    pub tracked_frames: usize,
+    /// Input indices of frames whose tracking was lost.
+    pub lost_frames: Vec<usize>,
+    /// True when the run stopped before the last frame.
+    pub partial: bool,
+    /// Why it stopped early.
+    pub stop_reason: Option<String>,
+    /// Wall time, seconds.
+    pub wall_s: f64,
+    /// Frames per second over the whole run.
+    pub fps: f64,
+    /// Seconds per stage.
+    pub stages: StageSecs,
+    /// Seconds spent reading and decoding input frames.
+    pub input_s: f64,
+    /// Peak resident memory of the process, bytes (Linux `VmHWM`; `None` elsewhere).
+    pub peak_rss_bytes: Option<u64>,
+    /// Compute backend.
+    pub backend: String,
+    /// GPU adapter, when one is used.
+    pub adapter: Option<String>,
+    /// Points written to points.ply.
+    pub points: usize,
+    /// Accuracy against ground truth, when the dataset has it.
+    pub accuracy: Option<AccuracySummary>,
+    /// `ate_rmse_m`, repeated at the top level for scripts.
+    pub ate_rmse_m: Option<f64>,
+}
+
+/// Peak resident set size from `/proc/self/status` (`VmHWM`), bytes.
+pub fn peak_rss_bytes() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib * 1024)
+}
+
+/// Options of [`run_dataset`].
+#[derive(Clone, Debug)]
+pub struct RunOptions {
+    /// Sensor mode.
+    pub mode: SlamMode,
+    /// System configuration (a preset, possibly overlaid from TOML).
+    pub config: SlamConfig,
+    /// Engine tuning.
+    pub tuning: SystemTuning,
+    /// Output folder (created).
+    pub out: std::path::PathBuf,
+    /// Backend name for the summary.
+    pub backend: String,
+    /// Adapter for the summary.
+    pub adapter: Option<String>,
+}
+
+/// Errors of a run: bad setup, or an output that could not be written.
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    /// The system could not start.
+    #[error(transparent)]
+    Slam(#[from] SlamError),
+    /// An output could not be written.
+    #[error("writing {path}: {message}")]
+    Write {
+        /// The file.
+        path: std::path::PathBuf,
+        /// What failed.
+        message: String,
+    },
+}
+
+fn write_err(path: &Path, e: impl std::fmt::Display) -> RunError {
+    RunError::Write {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    }
+}
+
+/// Runs the system over every frame of `dataset`, calling `progress(i)` after each, and
+/// writes the outputs. A frame that fails ends the run early with partial outputs.
+pub fn run_dataset(
+    dataset: &dyn Dataset,
+    options: &RunOptions,
+    mut progress: impl FnMut(usize),
+) -> Result<(RunSummary, SlamResult), RunError> {
+    let started = Instant::now();
+    let rig = dataset.stereo().map(|s| s.right_from_left);
+    let mut slam = Slam::new(
+        options.config.clone(),
+        options.tuning,
+        options.mode,
+        dataset.intrinsics(),
+        dataset.image_size(),
+        rig,
+    )?;
+    let mut stop_reason = None;
+    let mut input_s = 0.0;
+    for i in 0..dataset.len() {
+        let t = Instant::now();
+        let frame = match dataset.frame(i) {
+            Ok(f) => f,
+            Err(e) => {
+                stop_reason = Some(format!("frame {i}: {e}"));
+                break;
+            }
+        };
+        input_s += t.elapsed().as_secs_f64();
+        if let Err(e) = slam.track(&frame) {
+            stop_reason = Some(format!("frame {i}: {e}"));
+            break;
+        }
+        if let Some(reason) = slam.stopped() {
+            stop_reason = Some(reason.to_string());
+            break;
+        }
+        progress(i);
+    }
+    let result = slam.finish()?;
+    let wall_s = started.elapsed().as_secs_f64();
+    let alignment = if options.mode == SlamMode::Mono {
+        Alignment::Sim3
+    } else {
+        Alignment::Se3
+    };
+    let accuracy = dataset.ground_truth().and_then(|gt| {
+        let opts = EvalOptions {
+            alignment,
+            ..EvalOptions::default()
+        };
+        match evaluate(gt, &result.trajectory, &opts) {
+            Ok(r) => Some(AccuracySummary {
+                alignment,
+                matched: r.matched_pairs,
+                ate_rmse_m: r.ate.rmse,
+                rotation_rmse_deg: r.rotation_rmse_deg,
+                rpe_trans_rmse_m: r.rpe_trans.rmse,
+                scale: r.ref_from_est[7],
+            }),
+            Err(e) => {
+                tracing::warn!(error = %e, "could not evaluate against the ground truth");
+                None
+            }
+        }
+    });
+    let summary = RunSummary {
+        dataset: dataset.name().to_string(),
+        mode: options.mode,
+        frames: result.frames,
+        keyframes: result.keyframes.len(),
+        tracked_frames: result.frames - result.lost_frames.len(),
+        lost_frames: result.lost_frames.clone(),
+        partial: stop_reason.is_some(),
+        stop_reason,
+        wall_s,
+        fps: result.frames as f64 / wall_s.max(1e-9),
+        stages: result.stages,
+        input_s,
+        peak_rss_bytes: peak_rss_bytes(),
+        backend: options.backend.clone(),
+        adapter: options.adapter.clone(),
+        points: result.points.points.len(),
+        ate_rmse_m: accuracy.as_ref().map(|a| a.ate_rmse_m),
+        accuracy,
+    };
+    write_outputs(&options.out, &summary, &result)?;
+    Ok((summary, result))
+}
+
+/// Writes the four outputs atomically.
+pub fn write_outputs(
+    out: &Path,
+    summary: &RunSummary,
+    result: &SlamResult,
+) -> Result<(), RunError> {
+    std::fs::create_dir_all(out).map_err(|e| write_err(out, e))?;
+    let p = out.join("trajectory.tum");
+    result
+        .trajectory
+        .write_tum(&p)
+        .map_err(|e| write_err(&p, e))?;
+    let p = out.join("keyframes.tum");
+    result
+        .keyframes
+        .write_tum(&p)
+        .map_err(|e| write_err(&p, e))?;
+    let p = out.join("points.ply");
+    crate::io::ply::write_ply(&p, &result.points).map_err(|e| write_err(&p, e))?;
+    let p = out.join("summary.json");
+    crate::fsutil::write_atomic(&p, |w| {
+        serde_json::to_writer_pretty(&mut *w, summary).map_err(std::io::Error::other)?;
+        writeln!(w)
+    })
+    .map_err(|e| write_err(&p, e))?;
+    Ok(())
+}
+
+impl RunSummary {
+    /// A short table for the terminal.
+    pub fn to_table(&self) -> String {
+        let mut s = format!(
+            "dataset {} | mode {} | frames {} (tracked {}, lost {}) | keyframes {} | {:.1} fps ({:.2} s)\n",
+            self.dataset,
+            self.mode.as_str(),
+            self.frames,
+            self.tracked_frames,
+            self.lost_frames.len(),
+            self.keyframes,
+            self.fps,
+            self.wall_s
+        );
+        s += &format!(
+            "stages [s]: input {:.2}, features {:.2}, tracking {:.2}, frontend {:.2}, backend {:.2}\n",
+            self.input_s,
+            self.stages.features,
+            self.stages.tracking,
+            self.stages.frontend,
+            self.stages.backend
+        );
+        if let Some(a) = &self.accuracy {
+            s += &format!(
+                "ATE ({}) {:.4} m | rotation {:.3} deg | RPE {:.4} m | scale {:.4} | matched {}\n",
+                a.alignment,
+                a.ate_rmse_m,
+                a.rotation_rmse_deg,
+                a.rpe_trans_rmse_m,
+                a.scale,
+                a.matched
+            );
+        }
+        if let Some(m) = self.peak_rss_bytes {
+            s += &format!("peak RSS {:.1} MiB\n", m as f64 / (1024.0 * 1024.0));
+        }
+        if let Some(r) = &self.stop_reason {
+            s += &format!("PARTIAL: {r}\n");
+        }
+        s
+    }
+}

@@ -1,0 +1,121 @@
+//! Update operators: from correlation features and the current flow to a flow revision, a
+//! confidence and a depth damping (DROID-SLAM §3.2, "update operator").
+//!
+//! For an edge `(i, j)` and a source pixel `p` of frame `i`, the system reprojects `p` with
+//! the current poses and inverse depths to `coords = Π(G_ij ∘ Π⁻¹(p, d_i))` (grid pixels of
+//! frame `j`), samples the correlation pyramid there (`corr`, `[E, H, W, C]`, see
+//! [`crate::corr`]) and asks the operator for
+//! - a revision `r_ij` (grid pixels): the BA target is `p*_ij = coords + r_ij`;
+//! - a confidence `w_ij ≥ 0` per coordinate (the diagonal of `Σ_ij⁻¹` in the BA energy);
+//! - a damping `η ≥ 0` on the inverse depth of `p` (added to the diagonal `C` of the BA Hessian).
+//!
+//! Every operator feeds the same dense BA ([`crate::ba`]). [`classical::ClassicalOperator`] is
+//! weight-free and works out of the box; the learned ConvGRU (ONNX) implements the same trait
+//! in the networks issue.
+
+pub mod classical;
+pub mod photometric;
+
+pub use classical::{ClassicalConfig, ClassicalOperator};
+pub use photometric::Luma;
+
+use crate::corr::CorrConfig;
+
+/// Errors of an update operator (bad input shapes).
+#[derive(Debug, thiserror::Error)]
+pub enum UpdateError {
+    /// An input has the wrong size.
+    #[error("update operator: `{field}` has {actual} values, expected {expected} ({shape})")]
+    Shape {
+        /// The input name.
+        field: &'static str,
+        /// Values expected.
+        expected: usize,
+        /// Values given.
+        actual: usize,
+        /// The expected shape.
+        shape: &'static str,
+    },
+    /// A configuration value is out of range.
+    #[error("update operator config: `{field}`: expected {expected}, got {value}")]
+    Config {
+        /// The field.
+        field: &'static str,
+        /// What was expected.
+        expected: &'static str,
+        /// The value given.
+        value: String,
+    },
+}
+
+/// The images of one edge, for operators that refine photometrically.
+#[derive(Clone, Copy, Debug)]
+pub struct EdgeImages<'a> {
+    /// Luma of the source frame `i` at input resolution.
+    pub source: &'a Luma,
+    /// Luma of the target frame `j` at input resolution.
+    pub target: &'a Luma,
+}
+
+/// What an operator sees for a batch of `E` edges on an `H x W` grid.
+#[derive(Clone, Copy, Debug)]
+pub struct UpdateInput<'a> {
+    /// Number of edges `E`.
+    pub edges: usize,
+    /// Grid height `H`.
+    pub height: usize,
+    /// Grid width `W`.
+    pub width: usize,
+    /// Pyramid levels and lookup radius the correlation features were sampled with.
+    pub corr_config: CorrConfig,
+    /// Feature dimension `D` of the correlated features (unit vectors, so `√D · C` is a
+    /// cosine).
+    pub feature_dim: usize,
+    /// `[E, H, W, C]` correlation features at `coords` (channel order of [`crate::corr`]).
+    pub corr: &'a [f32],
+    /// `[E, H, W, 2]` current reprojections `(x, y)` in grid pixels of the target frame.
+    pub coords: &'a [f32],
+    /// `[E, H, W]` validity of each reprojection (in front of both cameras).
+    pub valid: &'a [bool],
+    /// Image pixels per grid cell (8 by default).
+    pub stride: usize,
+    /// Per edge images, when the operator may refine photometrically.
+    pub images: Option<&'a [EdgeImages<'a>]>,
+}
+
+/// What an operator returns for a batch of edges.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct UpdateOutput {
+    /// `[E, H, W, 2]` flow revisions `r_ij` (grid pixels).
+    pub delta: Vec<f32>,
+    /// `[E, H, W, 2]` confidences `w_ij ≥ 0`.
+    pub weight: Vec<f32>,
+    /// `[E, H, W]` inverse-depth damping `η ≥ 0` of the source pixel.
+    pub eta: Vec<f32>,
+}
+
+/// An update operator (weight-free or learned).
+pub trait UpdateOperator: Send {
+    /// A short name (`classical`, `learned`).
+    fn name(&self) -> &str;
+    /// Revisions, confidences and dampings for a batch of edges.
+    fn update(&mut self, input: &UpdateInput<'_>) -> Result<UpdateOutput, UpdateError>;
+}
+
+pub(crate) fn check_len(
+    field: &'static str,
+    actual: usize,
+    expected: usize,
+    shape: &'static str,
+) -> Result<(), UpdateError> {
+    if actual == expected {
+        Ok(())
+    } else {
+        Err(UpdateError::Shape {
+            field,
+            expected,
+            actual,
+            shape,
+        })
+    }
+}

@@ -1,0 +1,177 @@
+//! The SLAM system end to end on synthetic sequences (every modality) and, under
+//! `DENSA_DATA`, on a short TUM RGB-D window. Thresholds are the accuracy this weight-free
+//! system reaches today at these small sizes (see the README table), with margin; they catch
+//! regressions, not the final targets.
+
+mod common;
+
+use densa::config::{InputResize, SlamConfig};
+use densa::io::Dataset;
+use densa::sim::{SimConfig, SimDataset, SimScene};
+use densa::slam::output::{RunOptions, run_dataset};
+use densa::slam::{SlamMode, SystemTuning};
+
+fn sim_run(mode: SlamMode, frames: usize) -> (densa::slam::output::RunSummary, tempfile::TempDir) {
+    let scene = SimScene::new(&SimConfig {
+        width: 160,
+        height: 120,
+        frames,
+        supersample: false,
+        ..SimConfig::default()
+    })
+    .unwrap();
+    let dataset = SimDataset::new(scene, mode == SlamMode::Stereo);
+    let mut config = SlamConfig::default();
+    config.input.resize = InputResize::None;
+    let dir = tempfile::tempdir().unwrap();
+    let options = RunOptions {
+        mode,
+        config,
+        tuning: SystemTuning::default(),
+        out: dir.path().to_path_buf(),
+        backend: "cpu".into(),
+        adapter: None,
+    };
+    let (summary, _) = run_dataset(&dataset, &options, |_| {}).unwrap();
+    (summary, dir)
+}
+
+fn check_outputs(dir: &std::path::Path, frames: usize) {
+    let traj = densa::Trajectory::read_tum(&dir.join("trajectory.tum")).unwrap();
+    assert_eq!(traj.len(), frames, "a pose for every frame");
+    let kf = densa::Trajectory::read_tum(&dir.join("keyframes.tum")).unwrap();
+    assert!(kf.len() >= 2);
+    let cloud = densa::io::ply::read_ply(&dir.join("points.ply")).unwrap();
+    assert!(!cloud.points.is_empty());
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["frames"], frames);
+    assert_eq!(summary["partial"], false);
+    assert!(summary["ate_rmse_m"].as_f64().is_some());
+}
+
+#[test]
+fn sim_rgbd_end_to_end() {
+    let (s, dir) = sim_run(SlamMode::Rgbd, 40);
+    println!("{}", s.to_table());
+    check_outputs(dir.path(), 40);
+    assert_eq!(s.tracked_frames, 40);
+    let a = s.accuracy.unwrap();
+    assert!(a.ate_rmse_m < 0.03, "rgbd sim ATE {} m", a.ate_rmse_m);
+    assert!(
+        a.rotation_rmse_deg < 3.0,
+        "rgbd sim rotation {} deg",
+        a.rotation_rmse_deg
+    );
+}
+
+#[test]
+fn sim_stereo_end_to_end() {
+    let (s, dir) = sim_run(SlamMode::Stereo, 40);
+    println!("{}", s.to_table());
+    check_outputs(dir.path(), 40);
+    assert_eq!(s.tracked_frames, 40);
+    let a = s.accuracy.unwrap();
+    assert!(a.ate_rmse_m < 0.05, "stereo sim ATE {} m", a.ate_rmse_m);
+}
+
+#[test]
+fn sim_mono_end_to_end() {
+    let (s, dir) = sim_run(SlamMode::Mono, 40);
+    println!("{}", s.to_table());
+    check_outputs(dir.path(), 40);
+    let a = s.accuracy.unwrap();
+    assert_eq!(a.alignment, densa::eval::Alignment::Sim3);
+    assert!(
+        a.ate_rmse_m < 0.05,
+        "mono sim ATE (Sim3) {} m",
+        a.ate_rmse_m
+    );
+}
+
+#[test]
+fn runs_are_deterministic() {
+    let (_, a) = sim_run(SlamMode::Rgbd, 12);
+    let (_, b) = sim_run(SlamMode::Rgbd, 12);
+    let ta = std::fs::read_to_string(a.path().join("trajectory.tum")).unwrap();
+    let tb = std::fs::read_to_string(b.path().join("trajectory.tum")).unwrap();
+    assert_eq!(ta, tb);
+}
+
+#[test]
+fn prior_mode_says_it_is_not_available() {
+    let scene = SimScene::new(&SimConfig {
+        width: 64,
+        height: 48,
+        frames: 2,
+        ..SimConfig::default()
+    })
+    .unwrap();
+    let ds = SimDataset::new(scene, false);
+    let err = densa::slam::Slam::new(
+        SlamConfig::default(),
+        SystemTuning::default(),
+        SlamMode::Prior,
+        ds.intrinsics(),
+        ds.image_size(),
+        None,
+    )
+    .err()
+    .expect("prior mode is not available yet");
+    assert!(err.to_string().contains("not available"), "{err}");
+}
+
+#[test]
+fn stereo_without_a_rig_is_an_error() {
+    let err = densa::slam::Slam::new(
+        SlamConfig::default(),
+        SystemTuning::default(),
+        SlamMode::Stereo,
+        densa::geometry::Intrinsics::new(100.0, 100.0, 79.5, 59.5),
+        (160, 120),
+        None,
+    )
+    .err()
+    .expect("stereo needs a rig");
+    assert!(err.to_string().contains("stereo"), "{err}");
+}
+
+#[test]
+fn tum_rgbd_short_window() {
+    let Some(root) = common::data_root("tum_rgbd_short_window") else {
+        return;
+    };
+    let dir = root.join("tum_rgbd_fr1_rpy");
+    let mut config = SlamConfig::tum();
+    config.input.stride = 1;
+    config.input.max_frames = Some(20);
+    let probe =
+        densa::io::open_dataset(&dir, densa::io::DatasetFormat::Tum, &Default::default()).unwrap();
+    let (w, h) = probe.image_size();
+    let ds = densa::io::open_dataset(
+        &dir,
+        densa::io::DatasetFormat::Tum,
+        &config.input.load_options(w, h),
+    )
+    .unwrap();
+    let out = tempfile::tempdir().unwrap();
+    let options = RunOptions {
+        mode: SlamMode::Rgbd,
+        config,
+        tuning: SystemTuning::default(),
+        out: out.path().to_path_buf(),
+        backend: "cpu".into(),
+        adapter: None,
+    };
+    let (s, _) = run_dataset(ds.as_ref(), &options, |_| {}).unwrap();
+    println!("{}", s.to_table());
+    assert_eq!(s.frames, 20);
+    assert_eq!(s.tracked_frames, 20);
+    let a = s.accuracy.unwrap();
+    assert_eq!(a.matched, 20);
+    assert!(
+        a.rpe_trans_rmse_m < 0.05,
+        "TUM RPE {} m",
+        a.rpe_trans_rmse_m
+    );
+}
