@@ -5,6 +5,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 . scripts/test-env.sh
+# Show the adapter and ONNX Runtime the tests will use (the GPU tests run on it).
+cargo run --quiet -- info 2>/dev/null | grep -E "^(densa|backend|GPU adapter|ONNX)" || true
 if cargo nextest --version >/dev/null 2>&1; then
   cargo nextest run --no-fail-fast "$@"
   cargo test --doc --quiet

@@ -78,7 +78,7 @@ fn eval_rejects_an_unknown_alignment() {
 }
 
 #[test]
-fn demo_writes_ground_truth_points_and_summary() {
+fn demo_writes_ground_truth_and_slam_outputs() {
     let dir = tempfile::tempdir().unwrap();
     let out_dir = dir.path().join("demo");
     let out = densa(&[
@@ -105,11 +105,17 @@ fn demo_writes_ground_truth_points_and_summary() {
     let cloud = densa::io::ply::read_ply(&out_dir.join("points_gt.ply")).unwrap();
     // Frames 0 and 2, every 2nd pixel in x and y, all with valid depth inside the room.
     assert_eq!(cloud.points.len(), 2 * 32 * 24);
+    // The SLAM outputs of the run on the same sequence.
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out_dir.join("summary.json")).unwrap())
             .unwrap();
     assert_eq!(summary["frames"], 4);
-    assert_eq!(summary["points"], cloud.points.len());
+    assert_eq!(summary["mode"], "rgbd");
+    assert!(summary["ate_rmse_m"].as_f64().is_some());
+    let est = densa::Trajectory::read_tum(&out_dir.join("trajectory.tum")).unwrap();
+    assert_eq!(est.stamps_secs, gt.stamps_secs);
+    assert!(out_dir.join("keyframes.tum").is_file());
+    assert!(out_dir.join("points.ply").is_file());
 }
 
 #[test]
