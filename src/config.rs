@@ -42,6 +42,8 @@ use std::path::Path;
 pub const DROID_DEMO_AREA_PX: u32 = 384 * 512;
 /// DROID-SLAM trims images to a multiple of the feature stride (8).
 pub const DROID_CROP_MULTIPLE: u32 = 8;
+/// densa's default weight of the RGB-D depth prior (see [`BaSettings::alpha_depth`]).
+pub const DENSA_RGBD_ALPHA: f64 = 10.0;
 /// Keyframe buffer capacity (`--buffer 512` in `demo.py`, `test_tum.py`, `test_euroc.py`).
 pub const DROID_BUFFER: usize = 512;
 /// densa's KITTI keyframe buffer: sequence 00 has 4541 frames, and at 10 Hz with fast motion a
@@ -213,6 +215,9 @@ pub struct InputConfig {
     pub stride: usize,
     /// At most this many frames; default all.
     pub max_frames: Option<usize>,
+    /// Undistort the images with the dataset's distortion model before anything else
+    /// (default false, as DROID-SLAM's TUM setup; EuRoC is always rectified).
+    pub undistort: bool,
 }
 
 impl Default for InputConfig {
@@ -226,6 +231,7 @@ impl Default for InputConfig {
             start: 0,
             stride: 1,
             max_frames: None,
+            undistort: false,
         }
     }
 }
@@ -249,6 +255,7 @@ impl InputConfig {
             start: self.start,
             stride: self.stride,
             max_frames: self.max_frames,
+            undistort: self.undistort,
             ..LoadOptions::default()
         }
     }
@@ -440,8 +447,11 @@ pub struct BaSettings {
     pub eta_scale: f64,
     /// Floor added to `η` (`factor_graph.py`: `EP = 1e-7`).
     pub eta_floor: f64,
-    /// Weight of the sensor-depth (RGB-D) prior on `disp` (`droid_kernels.cu`:
-    /// `alpha = 0.05`).
+    /// Weight α of the sensor-depth (RGB-D) prior `α (d − d_sensor)²` on `disp`. DROID-SLAM
+    /// uses `alpha = 0.05` (`droid_kernels.cu`) with its learned weights; with the weight-free
+    /// operator densa measured [`DENSA_RGBD_ALPHA`] to be far better (sim 320x240, 100
+    /// frames: ATE 32.7 mm at 0.05, 7.0 mm at 1, 3.0 mm at 10, 2.0 mm at 100; TUM fr1/rpy
+    /// 120 frames: 69.8 mm at 0.05, 41.6 mm at 10).
     pub alpha_depth: f64,
     /// Points closer than this are invalid (`droid_kernels.cu`: `MIN_DEPTH 0.25`), in the
     /// map's units.
@@ -458,7 +468,7 @@ impl Default for BaSettings {
             ep: 0.1,
             eta_scale: 0.2,
             eta_floor: 1e-7,
-            alpha_depth: 0.05,
+            alpha_depth: DENSA_RGBD_ALPHA,
             min_depth: 0.25,
             min_disp: 0.001,
         }
@@ -503,6 +513,9 @@ pub struct SlamConfig {
     pub ba: BaSettings,
     /// The keyframe buffer.
     pub video: VideoConfig,
+    /// densa's engine settings that DROID-SLAM has no counterpart for (the weight-free
+    /// operator, tracking rounds, loss detection).
+    pub system: crate::slam::SystemTuning,
 }
 
 /// `test_tum.py` resizes 640 x 480 to 352 x 256 …

@@ -9,8 +9,8 @@ use densa::eval::{Alignment, EvalOptions};
 use densa::gpu::{BackendRequest, GpuOptions};
 use densa::io::ply::{PointCloud, write_ply};
 use densa::sim::{SimConfig, SimDataset, SimPath, SimScene};
+use densa::slam::SlamMode;
 use densa::slam::output::{RunOptions, run_dataset};
-use densa::slam::{SlamMode, SystemTuning};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::PathBuf;
 use std::time::Instant;
@@ -361,7 +361,6 @@ fn run_and_report(
     let options = RunOptions {
         mode,
         config,
-        tuning: SystemTuning::default(),
         out: out.to_path_buf(),
         backend: backend.to_string(),
         adapter: None,

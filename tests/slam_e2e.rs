@@ -8,8 +8,8 @@ mod common;
 use densa::config::{InputResize, SlamConfig};
 use densa::io::Dataset;
 use densa::sim::{SimConfig, SimDataset, SimScene};
+use densa::slam::SlamMode;
 use densa::slam::output::{RunOptions, run_dataset};
-use densa::slam::{SlamMode, SystemTuning};
 
 fn sim_run(mode: SlamMode, frames: usize) -> (densa::slam::output::RunSummary, tempfile::TempDir) {
     let scene = SimScene::new(&SimConfig {
@@ -27,7 +27,6 @@ fn sim_run(mode: SlamMode, frames: usize) -> (densa::slam::output::RunSummary, t
     let options = RunOptions {
         mode,
         config,
-        tuning: SystemTuning::default(),
         out: dir.path().to_path_buf(),
         backend: "cpu".into(),
         adapter: None,
@@ -57,7 +56,7 @@ fn sim_rgbd_end_to_end() {
     check_outputs(dir.path(), 40);
     assert_eq!(s.tracked_frames, 40);
     let a = s.accuracy.unwrap();
-    assert!(a.ate_rmse_m < 0.03, "rgbd sim ATE {} m", a.ate_rmse_m);
+    assert!(a.ate_rmse_m < 0.01, "rgbd sim ATE {} m", a.ate_rmse_m);
     assert!(
         a.rotation_rmse_deg < 3.0,
         "rgbd sim rotation {} deg",
@@ -72,7 +71,7 @@ fn sim_stereo_end_to_end() {
     check_outputs(dir.path(), 40);
     assert_eq!(s.tracked_frames, 40);
     let a = s.accuracy.unwrap();
-    assert!(a.ate_rmse_m < 0.05, "stereo sim ATE {} m", a.ate_rmse_m);
+    assert!(a.ate_rmse_m < 0.015, "stereo sim ATE {} m", a.ate_rmse_m);
 }
 
 #[test]
@@ -110,7 +109,6 @@ fn prior_mode_says_it_is_not_available() {
     let ds = SimDataset::new(scene, false);
     let err = densa::slam::Slam::new(
         SlamConfig::default(),
-        SystemTuning::default(),
         SlamMode::Prior,
         ds.intrinsics(),
         ds.image_size(),
@@ -125,7 +123,6 @@ fn prior_mode_says_it_is_not_available() {
 fn stereo_without_a_rig_is_an_error() {
     let err = densa::slam::Slam::new(
         SlamConfig::default(),
-        SystemTuning::default(),
         SlamMode::Stereo,
         densa::geometry::Intrinsics::new(100.0, 100.0, 79.5, 59.5),
         (160, 120),
@@ -158,7 +155,6 @@ fn tum_rgbd_short_window() {
     let options = RunOptions {
         mode: SlamMode::Rgbd,
         config,
-        tuning: SystemTuning::default(),
         out: out.path().to_path_buf(),
         backend: "cpu".into(),
         adapter: None,

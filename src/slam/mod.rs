@@ -267,7 +267,6 @@ impl Slam {
     /// stereo `right_from_left` (needed by the stereo mode).
     pub fn new(
         config: SlamConfig,
-        tuning: SystemTuning,
         mode: SlamMode,
         intrinsics: Intrinsics,
         image_size: (u32, u32),
@@ -282,6 +281,7 @@ impl Slam {
                     .into(),
             ));
         }
+        let tuning = config.system;
         let extractor = FeatureExtractor::new(&config.features)?;
         let stride = config.features.stride as usize;
         let (gw, gh) = crate::features::grid_size(image_size.0, image_size.1, stride as u32);

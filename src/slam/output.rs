@@ -5,7 +5,7 @@
 //! midway the system still finishes on the frames so far, writes every output, and marks the
 //! summary `"partial": true` with the reason.
 
-use super::{Slam, SlamError, SlamMode, SlamResult, StageSecs, SystemTuning};
+use super::{Slam, SlamError, SlamMode, SlamResult, StageSecs};
 use crate::config::SlamConfig;
 use crate::eval::{Alignment, EvalOptions, evaluate};
 use crate::io::Dataset;
@@ -85,8 +85,6 @@ pub struct RunOptions {
     pub mode: SlamMode,
     /// System configuration (a preset, possibly overlaid from TOML).
     pub config: SlamConfig,
-    /// Engine tuning.
-    pub tuning: SystemTuning,
     /// Output folder (created).
     pub out: std::path::PathBuf,
     /// Backend name for the summary.
@@ -129,7 +127,6 @@ pub fn run_dataset(
     let rig = dataset.stereo().map(|s| s.right_from_left);
     let mut slam = Slam::new(
         options.config.clone(),
-        options.tuning,
         options.mode,
         dataset.intrinsics(),
         dataset.image_size(),

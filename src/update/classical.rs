@@ -153,12 +153,13 @@ fn corr_peak(corr: &[f32], levels: usize, radius: usize, cos_scale: f32) -> ([f3
     let mut fallback = ([0.0; 2], false, 0.0);
     for level in 0..levels {
         let window = &corr[level * len..(level + 1) * len];
-        let (best, &peak) = window
-            .iter()
-            .enumerate()
-            .fold((0, &f32::NEG_INFINITY), |acc, (k, v)| {
-                if *v > *acc.1 { (k, v) } else { acc }
-            });
+        let (best, &peak) =
+            window
+                .iter()
+                .enumerate()
+                .fold((0, &f32::NEG_INFINITY), |acc, (k, v)| {
+                    if *v > *acc.1 { (k, v) } else { acc }
+                });
         let ox = (best / side) as i32 - r;
         let oy = (best % side) as i32 - r;
         let scale = (1u32 << level) as f32;
