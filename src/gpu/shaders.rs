@@ -33,17 +33,20 @@ pub enum Prelude {
     Se3,
     /// `common/proj.wgsl`: pinhole proj, iproj and the proj Jacobian.
     Proj,
+    /// `common/f16.wgsl`: binary16 packing of two values per u32 word (f16 volume storage).
+    F16,
 }
 
 impl Prelude {
     /// Every prelude.
-    pub const ALL: [Prelude; 2] = [Self::Se3, Self::Proj];
+    pub const ALL: [Prelude; 3] = [Self::Se3, Self::Proj, Self::F16];
 
     /// File name relative to `shaders/`.
     pub fn file_name(&self) -> &'static str {
         match self {
             Self::Se3 => "common/se3.wgsl",
             Self::Proj => "common/proj.wgsl",
+            Self::F16 => "common/f16.wgsl",
         }
     }
 
@@ -52,6 +55,7 @@ impl Prelude {
         match self {
             Self::Se3 => include_str!("../../shaders/common/se3.wgsl"),
             Self::Proj => include_str!("../../shaders/common/proj.wgsl"),
+            Self::F16 => include_str!("../../shaders/common/f16.wgsl"),
         }
     }
 }
@@ -132,7 +136,8 @@ impl ShaderId {
     pub fn preludes(&self) -> &'static [Prelude] {
         match self {
             Self::GeometryCheck => &[Prelude::Se3, Prelude::Proj],
-            Self::CorrVolume | Self::CorrPool | Self::CorrSample | Self::CorrAlt => &[],
+            Self::CorrVolume | Self::CorrPool | Self::CorrSample => &[Prelude::F16],
+            Self::CorrAlt => &[],
             Self::BaLinearize | Self::BaAccum | Self::BaDepth | Self::BaSchur | Self::BaBacksub => {
                 &[]
             }
