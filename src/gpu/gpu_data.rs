@@ -328,91 +328,7 @@ pub fn layouts() -> Vec<MirrorLayout> {
         },
         MirrorLayout {
             wgsl_name: "BaParams",
-            file: "ba_linearize.wgsl",
-            size: std::mem::size_of::<BaParams>(),
-            align: std::mem::align_of::<BaParams>(),
-            fields: field_offsets!(BaParams {
-                edges,
-                pixels,
-                width,
-                frames,
-                groups,
-                pairs,
-                huber,
-                min_depth_ratio,
-                intrinsics,
-                min_disp,
-                alpha,
-                pad0,
-                pad1
-            }),
-        },
-        MirrorLayout {
-            wgsl_name: "BaParams",
-            file: "ba_accum.wgsl",
-            size: std::mem::size_of::<BaParams>(),
-            align: std::mem::align_of::<BaParams>(),
-            fields: field_offsets!(BaParams {
-                edges,
-                pixels,
-                width,
-                frames,
-                groups,
-                pairs,
-                huber,
-                min_depth_ratio,
-                intrinsics,
-                min_disp,
-                alpha,
-                pad0,
-                pad1
-            }),
-        },
-        MirrorLayout {
-            wgsl_name: "BaParams",
-            file: "ba_depth.wgsl",
-            size: std::mem::size_of::<BaParams>(),
-            align: std::mem::align_of::<BaParams>(),
-            fields: field_offsets!(BaParams {
-                edges,
-                pixels,
-                width,
-                frames,
-                groups,
-                pairs,
-                huber,
-                min_depth_ratio,
-                intrinsics,
-                min_disp,
-                alpha,
-                pad0,
-                pad1
-            }),
-        },
-        MirrorLayout {
-            wgsl_name: "BaParams",
-            file: "ba_schur.wgsl",
-            size: std::mem::size_of::<BaParams>(),
-            align: std::mem::align_of::<BaParams>(),
-            fields: field_offsets!(BaParams {
-                edges,
-                pixels,
-                width,
-                frames,
-                groups,
-                pairs,
-                huber,
-                min_depth_ratio,
-                intrinsics,
-                min_disp,
-                alpha,
-                pad0,
-                pad1
-            }),
-        },
-        MirrorLayout {
-            wgsl_name: "BaParams",
-            file: "ba_backsub.wgsl",
+            file: "common/ba_params.wgsl",
             size: std::mem::size_of::<BaParams>(),
             align: std::mem::align_of::<BaParams>(),
             fields: field_offsets!(BaParams {
@@ -564,8 +480,8 @@ pub struct CorrAltParams {
 
 /// Uniform parameters of the dense-BA kernels (`shaders/ba_*.wgsl`).
 ///
-/// Keep in sync with `struct BaParams` in `shaders/ba_linearize.wgsl`, `ba_accum.wgsl`,
-/// `ba_depth.wgsl`, `ba_schur.wgsl` and `ba_backsub.wgsl` (declared identically in each).
+/// Keep in sync with `struct BaParams` in `shaders/common/ba_params.wgsl`, the prelude of
+/// every `ba_*.wgsl` kernel.
 #[repr(C, align(16))]
 #[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
 pub struct BaParams {

@@ -35,11 +35,13 @@ pub enum Prelude {
     Proj,
     /// `common/f16.wgsl`: binary16 packing of two values per u32 word (f16 volume storage).
     F16,
+    /// `common/ba_params.wgsl`: the BA kernels' uniform parameters and layout constants.
+    BaParams,
 }
 
 impl Prelude {
     /// Every prelude.
-    pub const ALL: [Prelude; 3] = [Self::Se3, Self::Proj, Self::F16];
+    pub const ALL: [Prelude; 4] = [Self::Se3, Self::Proj, Self::F16, Self::BaParams];
 
     /// File name relative to `shaders/`.
     pub fn file_name(&self) -> &'static str {
@@ -47,6 +49,7 @@ impl Prelude {
             Self::Se3 => "common/se3.wgsl",
             Self::Proj => "common/proj.wgsl",
             Self::F16 => "common/f16.wgsl",
+            Self::BaParams => "common/ba_params.wgsl",
         }
     }
 
@@ -56,6 +59,7 @@ impl Prelude {
             Self::Se3 => include_str!("../../shaders/common/se3.wgsl"),
             Self::Proj => include_str!("../../shaders/common/proj.wgsl"),
             Self::F16 => include_str!("../../shaders/common/f16.wgsl"),
+            Self::BaParams => include_str!("../../shaders/common/ba_params.wgsl"),
         }
     }
 }
@@ -139,7 +143,7 @@ impl ShaderId {
             Self::CorrVolume | Self::CorrPool | Self::CorrSample => &[Prelude::F16],
             Self::CorrAlt => &[],
             Self::BaLinearize | Self::BaAccum | Self::BaDepth | Self::BaSchur | Self::BaBacksub => {
-                &[]
+                &[Prelude::BaParams]
             }
         }
     }
