@@ -234,22 +234,7 @@ impl VolumeKernel {
         ctx: &GpuContext,
         buffers: &[&wgpu::Buffer],
     ) -> Result<wgpu::BindGroup, GpuError> {
-        let entries: Vec<wgpu::BindGroupEntry<'_>> = buffers
-            .iter()
-            .enumerate()
-            .map(|(i, b)| wgpu::BindGroupEntry {
-                binding: i as u32,
-                resource: b.as_entire_binding(),
-            })
-            .collect();
-        let label = format!("bg:{}", self.name);
-        ctx.scoped(&label, || {
-            ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
-                label: Some(&label),
-                layout: &self.bgl,
-                entries: &entries,
-            })
-        })
+        crate::gpu::pipeline::create_bind_group(ctx, &self.name, &self.bgl, buffers)
     }
 }
 

@@ -196,22 +196,7 @@ impl ComputeKernel {
                 got: buffers.len(),
             });
         }
-        let entries: Vec<wgpu::BindGroupEntry<'_>> = buffers
-            .iter()
-            .enumerate()
-            .map(|(i, b)| wgpu::BindGroupEntry {
-                binding: i as u32,
-                resource: b.as_entire_binding(),
-            })
-            .collect();
-        let label = format!("bg:{}", self.name);
-        ctx.scoped(&label, || {
-            ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
-                label: Some(&label),
-                layout: &self.bgl,
-                entries: &entries,
-            })
-        })
+        create_bind_group(ctx, &self.name, &self.bgl, buffers)
     }
 
     /// Records one compute pass dispatching `workgroups` into `encoder`.
@@ -276,6 +261,31 @@ impl ComputeKernel {
         )?;
         self.dispatch(ctx, buffers, workgroups, timer)
     }
+}
+
+/// A bind group labelled `bg:<name>` that binds `buffers[i]` whole at binding `i` of `bgl`.
+pub fn create_bind_group(
+    ctx: &GpuContext,
+    name: &str,
+    bgl: &wgpu::BindGroupLayout,
+    buffers: &[&wgpu::Buffer],
+) -> Result<wgpu::BindGroup, GpuError> {
+    let entries: Vec<wgpu::BindGroupEntry<'_>> = buffers
+        .iter()
+        .enumerate()
+        .map(|(i, b)| wgpu::BindGroupEntry {
+            binding: i as u32,
+            resource: b.as_entire_binding(),
+        })
+        .collect();
+    let label = format!("bg:{name}");
+    ctx.scoped(&label, || {
+        ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some(&label),
+            layout: bgl,
+            entries: &entries,
+        })
+    })
 }
 
 #[cfg(test)]

@@ -636,18 +636,8 @@ impl Slam {
                     target: rl,
                 });
             }
-            let out = self.operator.update(&UpdateInput {
-                edges: n_edges,
-                height: self.gh,
-                width: self.gw,
-                corr_config: self.corr_config,
-                feature_dim: d,
-                corr: &corr,
-                coords: &coords,
-                valid: &valid,
-                stride: self.stride,
-                images: Some(&images),
-            })?;
+            let input = self.update_input(n_edges, &corr, &coords, &valid, &images);
+            let out = self.operator.update(&input)?;
             let mut out = out;
             for e in 0..n_edges {
                 for (k, known) in self.keyframes[r].known.iter().enumerate() {
@@ -721,6 +711,29 @@ impl Slam {
         }
         let flow = if n > 0 { sum / n as f64 } else { 0.0 };
         Ok((pose, flow, tracked, ok))
+    }
+
+    /// The operator's input for `edges` edges on this system's grid.
+    fn update_input<'a>(
+        &self,
+        edges: usize,
+        corr: &'a [f32],
+        coords: &'a [f32],
+        valid: &'a [bool],
+        images: &'a [EdgeImages<'a>],
+    ) -> UpdateInput<'a> {
+        UpdateInput {
+            edges,
+            height: self.gh,
+            width: self.gw,
+            corr_config: self.corr_config,
+            feature_dim: self.extractor.config().dim,
+            corr,
+            coords,
+            valid,
+            stride: self.stride,
+            images: Some(images),
+        }
     }
 
     fn ba_config(&self) -> BaConfig {
@@ -861,18 +874,8 @@ impl Slam {
                     },
                 })
                 .collect();
-            let out = self.operator.update(&UpdateInput {
-                edges: ne,
-                height: self.gh,
-                width: self.gw,
-                corr_config: self.corr_config,
-                feature_dim: d,
-                corr: &corr,
-                coords: &coords,
-                valid: &valid,
-                stride: self.stride,
-                images: Some(&images),
-            })?;
+            let input = self.update_input(ne, &corr, &coords, &valid, &images);
+            let out = self.operator.update(&input)?;
             // η per frame: the operator's damping averaged over the edges leaving it.
             let mut eta = vec![0.0f64; m * hw];
             let mut count = vec![0usize; m];
