@@ -171,3 +171,65 @@ fn tum_rgbd_short_window() {
         a.rpe_trans_rmse_m
     );
 }
+
+/// Memory stays bounded: with a keyframe buffer of 3, a sequence 4x longer adds only the
+/// pose-and-depth remainder of each extra keyframe (and a frame record per frame), never
+/// their images or features.
+#[test]
+fn keyframe_memory_is_bounded_on_a_longer_sequence() {
+    let run = |frames: usize| {
+        let scene = SimScene::new(&SimConfig {
+            width: 128,
+            height: 96,
+            frames,
+            supersample: false,
+            ..SimConfig::default()
+        })
+        .unwrap();
+        let ds = SimDataset::new(scene, false);
+        let mut config = SlamConfig::default();
+        config.input.resize = InputResize::None;
+        config.video.buffer = 3;
+        config.filter.thresh_px = 0.6;
+        config.system.backend_iters = 0;
+        let dir = tempfile::tempdir().unwrap();
+        let options = RunOptions {
+            mode: SlamMode::Rgbd,
+            config,
+            out: dir.path().to_path_buf(),
+            backend: "cpu".into(),
+            adapter: None,
+        };
+        run_dataset(&ds, &options, |_| {}).unwrap().0
+    };
+    let short = run(60);
+    let long = run(240);
+    // Both runs are past the buffer, so both hold exactly 3 keyframes with images.
+    assert!(
+        short.keyframes > 3,
+        "{} keyframes in the short run",
+        short.keyframes
+    );
+    assert!(
+        long.keyframes > short.keyframes + 3,
+        "{} vs {} keyframes",
+        long.keyframes,
+        short.keyframes
+    );
+    // A frozen keyframe keeps f64 depths, a mask and an RGB thumbnail of its 16x12 grid.
+    let cells = 16 * 12;
+    let frozen_bytes = cells * (8 + 1 + 3);
+    let record_bytes = 128;
+    let allowed = short.keyframe_memory_bytes
+        + (long.keyframes - short.keyframes) * frozen_bytes
+        + (long.frames - short.frames) * record_bytes;
+    assert!(
+        long.keyframe_memory_bytes <= allowed,
+        "{} bytes after {} frames vs {} allowed ({} after {})",
+        long.keyframe_memory_bytes,
+        long.frames,
+        allowed,
+        short.keyframe_memory_bytes,
+        short.frames
+    );
+}

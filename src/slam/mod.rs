@@ -216,6 +216,33 @@ struct Keyframe {
     disp: Vec<f64>,
     /// Cells whose inverse depth is measured (sensor) or estimated by BA, not filled in.
     known: Vec<bool>,
+    /// Images and features released to bound memory (see [`Slam::memory_bytes`]); the pose
+    /// and depths stay, but the keyframe no longer takes part in any BA.
+    frozen: bool,
+}
+
+impl Keyframe {
+    fn memory_bytes(&self) -> usize {
+        let d = &self.data;
+        let luma = |l: &Luma| l.data.len() * std::mem::size_of::<f32>();
+        let feats = |f: &FeatureMap| f.data.len() * std::mem::size_of::<f32>();
+        luma(&d.luma)
+            + feats(&d.features)
+            + d.right.as_ref().map_or(0, |(l, f)| luma(l) + feats(f))
+            + d.sensor_disp.as_ref().map_or(0, |v| v.len() * 8)
+            + d.color.as_raw().len()
+            + self.disp.len() * 8
+            + self.known.len()
+    }
+
+    /// Drops everything a BA needs but the pose and depths.
+    fn freeze(&mut self) {
+        self.frozen = true;
+        self.data.luma.data = Vec::new();
+        self.data.features.data = Vec::new();
+        self.data.right = None;
+        self.data.sensor_disp = None;
+    }
 }
 
 /// What a finished (or stopped) run returns.
@@ -233,6 +260,8 @@ pub struct SlamResult {
     pub stages: StageSecs,
     /// Frames processed.
     pub frames: usize,
+    /// [`Slam::memory_bytes`] at the end of the run.
+    pub memory_bytes: usize,
 }
 
 /// The SLAM engine: feed frames with [`Slam::track`], then call [`Slam::finish`].
@@ -330,6 +359,17 @@ impl Slam {
         self.keyframes.len()
     }
 
+    /// Bytes the keyframes hold (images, features, depths). Only the newest `video.buffer`
+    /// keyframes keep images and features, so this grows by a few KiB per keyframe beyond
+    /// the buffer (pose, depths and a thumbnail for the point cloud).
+    pub fn memory_bytes(&self) -> usize {
+        self.keyframes
+            .iter()
+            .map(Keyframe::memory_bytes)
+            .sum::<usize>()
+            + self.records.len() * std::mem::size_of::<FrameRecord>()
+    }
+
     fn prepare(&mut self, frame: &Frame) -> Result<FrameData, SlamError> {
         let t = Instant::now();
         let luma = Luma::from_rgb(&frame.image);
@@ -414,6 +454,7 @@ impl Slam {
                 cam_from_world: Se3::IDENTITY,
                 disp,
                 known,
+                frozen: false,
             });
             self.records.push(FrameRecord {
                 tstamp_secs: frame.tstamp_secs,
@@ -465,8 +506,13 @@ impl Slam {
                 cam_from_world: pose,
                 disp,
                 known,
+                frozen: false,
             });
             let k = self.keyframes.len() - 1;
+            // Bounded memory: keyframes older than the buffer keep only pose and depths.
+            if let Some(old) = k.checked_sub(self.config.video.buffer) {
+                self.keyframes[old].freeze();
+            }
             self.records.push(FrameRecord {
                 tstamp_secs: frame.tstamp_secs,
                 reference: k,
@@ -759,7 +805,8 @@ impl Slam {
             .window
             .min(self.tuning.frontend_window)
             .max(2);
-        let start = n.saturating_sub(window);
+        let first_active = self.keyframes.iter().take_while(|k| k.frozen).count();
+        let start = n.saturating_sub(window).max(first_active);
         self.window_ba(
             start,
             n,
@@ -943,9 +990,10 @@ impl Slam {
     pub fn finish(mut self) -> Result<SlamResult, SlamError> {
         let t = Instant::now();
         let n = self.keyframes.len();
-        if n >= 2 && self.tuning.backend_iters > 0 {
+        let first_active = self.keyframes.iter().take_while(|k| k.frozen).count();
+        if n - first_active >= 2 && self.tuning.backend_iters > 0 {
             self.window_ba(
-                0,
+                first_active,
                 n,
                 self.config.backend.radius,
                 1,
@@ -972,7 +1020,9 @@ impl Slam {
             keyframes.push(kf.data.tstamp_secs, kf.cam_from_world.inverse());
         }
         let points = self.point_cloud();
+        let memory_bytes = self.memory_bytes();
         Ok(SlamResult {
+            memory_bytes,
             frames: self.records.len(),
             trajectory,
             keyframes,

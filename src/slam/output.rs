@@ -58,6 +58,8 @@ pub struct RunSummary {
     pub input_s: f64,
     /// Peak resident memory of the process, bytes (Linux `VmHWM`; `None` elsewhere).
     pub peak_rss_bytes: Option<u64>,
+    /// Bytes the keyframe store held at the end ([`super::Slam::memory_bytes`]).
+    pub keyframe_memory_bytes: usize,
     /// Compute backend.
     pub backend: String,
     /// GPU adapter, when one is used.
@@ -195,6 +197,7 @@ pub fn run_dataset(
         stages: result.stages,
         input_s,
         peak_rss_bytes: peak_rss_bytes(),
+        keyframe_memory_bytes: result.memory_bytes,
         backend: options.backend.clone(),
         adapter: options.adapter.clone(),
         points: result.points.points.len(),
