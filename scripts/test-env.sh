@@ -39,5 +39,11 @@ if [ -z "${ORT_DYLIB_PATH:-}" ]; then
 fi
 
 root_dir="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
-export DENSA_DATA="${DENSA_DATA:-$root_dir/../shared/data}"
-echo "test-env: VK_DRIVER_FILES=${VK_DRIVER_FILES:-<unset>} ORT_DYLIB_PATH=${ORT_DYLIB_PATH:-<unset>} DENSA_DATA=$DENSA_DATA DENSA_REQUIRE_GPU=${DENSA_REQUIRE_GPU:-0}"
+if [ -z "${DENSA_DATA:-}" ]; then
+  if [ -d "$root_dir/../shared/data" ]; then
+    export DENSA_DATA="$root_dir/../shared/data"
+  else
+    echo "test-env: no ../shared/data beside the checkout; the dataset tests will skip (set DENSA_DATA)"
+  fi
+fi
+echo "test-env: VK_DRIVER_FILES=${VK_DRIVER_FILES:-<unset>} ORT_DYLIB_PATH=${ORT_DYLIB_PATH:-<unset>} DENSA_DATA=${DENSA_DATA:-<unset>} DENSA_REQUIRE_GPU=${DENSA_REQUIRE_GPU:-0}"
