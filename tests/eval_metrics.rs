@@ -442,3 +442,42 @@ fn errors_are_reported() {
     };
     assert!(evaluate(&line, &line, &opts).is_ok());
 }
+
+/// The orientation-aligned rotation error removes any constant rotation offset between the
+/// frames and measures only the per-pose disagreement.
+#[test]
+fn orientation_aligned_rotation_error_ignores_a_constant_offset() {
+    use densa::eval::metrics::orientation_aligned_rotation_errors_deg;
+    use densa::geometry::{Se3, So3};
+    use glam::DVec3;
+    let offset = So3::exp(DVec3::new(0.3, -2.0, 1.1));
+    let reference: Vec<Se3> = (0..20)
+        .map(|k| {
+            Se3::new(
+                So3::exp(DVec3::new(0.05 * k as f64, 0.02, -0.01 * k as f64)),
+                DVec3::ZERO,
+            )
+        })
+        .collect();
+    let same: Vec<Se3> = reference
+        .iter()
+        .map(|p| Se3::new(offset.inverse() * p.rotation, p.translation))
+        .collect();
+    let errs = orientation_aligned_rotation_errors_deg(&reference, &same);
+    assert!(errs.iter().all(|e| *e < 1e-6), "{errs:?}");
+    // A 1 degree wobble on every other pose is measured (about 0.5 deg from the mean).
+    let wobbly: Vec<Se3> = same
+        .iter()
+        .enumerate()
+        .map(|(k, p)| {
+            let w = if k % 2 == 0 { 1f64.to_radians() } else { 0.0 };
+            Se3::new(
+                p.rotation * So3::exp(DVec3::new(0.0, 0.0, w)),
+                p.translation,
+            )
+        })
+        .collect();
+    let errs = orientation_aligned_rotation_errors_deg(&reference, &wobbly);
+    let rms = (errs.iter().map(|e| e * e).sum::<f64>() / errs.len() as f64).sqrt();
+    assert!((rms - 0.5).abs() < 0.05, "rms {rms}");
+}

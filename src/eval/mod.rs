@@ -150,6 +150,12 @@ pub struct EvalReport {
     pub ape_rot_deg: ErrorStats,
     /// RMSE of the APE rotation angle, degrees (`ape_rot_deg.rmse`).
     pub rotation_rmse_deg: f64,
+    /// RMSE of the rotation angle, degrees, after the rotation-only alignment that fits the
+    /// orientations themselves ([`metrics::orientation_aligned_rotation_errors_deg`]). Unlike
+    /// [`EvalReport::rotation_rmse_deg`] it does not depend on the position fit, which leaves
+    /// the orientation unconstrained on rotation-dominated or straight paths. densa's own
+    /// metric; evo has no counterpart.
+    pub rotation_rmse_deg_orientation_aligned: f64,
     /// RPE translation, metres.
     pub rpe_trans: ErrorStats,
     /// RPE rotation angle, degrees.
@@ -202,6 +208,11 @@ impl EvalReport {
                 name, s.rmse, s.mean, s.median, s.std, s.min, s.max, s.count
             );
         }
+        let _ = writeln!(
+            out,
+            "rotation RMSE after orientation-only alignment [deg]: {:.6}",
+            self.rotation_rmse_deg_orientation_aligned
+        );
         out
     }
 }
@@ -262,7 +273,11 @@ pub fn evaluate(
     let ape_rot_deg = metrics::ape_rotation_deg(&ref_poses, &aligned)?;
     let rpe_trans = metrics::rpe_translation(&ref_poses, &aligned, opts.rpe_delta_frames)?;
     let rpe_rot_deg = metrics::rpe_rotation_deg(&ref_poses, &aligned, opts.rpe_delta_frames)?;
+    let orient = metrics::orientation_aligned_rotation_errors_deg(&ref_poses, &est_poses);
+    let rotation_rmse_deg_orientation_aligned =
+        (orient.iter().map(|e| e * e).sum::<f64>() / orient.len().max(1) as f64).sqrt();
     Ok(EvalReport {
+        rotation_rmse_deg_orientation_aligned,
         alignment: opts.alignment,
         options: *opts,
         reference_poses: reference.len(),

@@ -23,6 +23,10 @@ pub struct AccuracySummary {
     pub ate_rmse_m: f64,
     /// Rotation error RMSE after alignment, degrees.
     pub rotation_rmse_deg: f64,
+    /// Rotation error RMSE after an orientation-only alignment, degrees (well defined also
+    /// when the position fit leaves the orientation free; see
+    /// [`crate::eval::EvalReport::rotation_rmse_deg_orientation_aligned`]).
+    pub rotation_rmse_deg_orientation_aligned: f64,
     /// RPE translation RMSE over one frame, metres.
     pub rpe_trans_rmse_m: f64,
     /// Scale of the Sim3 alignment (1 for SE3).
@@ -174,6 +178,7 @@ pub fn run_dataset(
                 matched: r.matched_pairs,
                 ate_rmse_m: r.ate.rmse,
                 rotation_rmse_deg: r.rotation_rmse_deg,
+                rotation_rmse_deg_orientation_aligned: r.rotation_rmse_deg_orientation_aligned,
                 rpe_trans_rmse_m: r.rpe_trans.rmse,
                 scale: r.ref_from_est[7],
             }),
@@ -260,10 +265,11 @@ impl RunSummary {
         );
         if let Some(a) = &self.accuracy {
             s += &format!(
-                "ATE ({}) {:.4} m | rotation {:.3} deg | RPE {:.4} m | scale {:.4} | matched {}\n",
+                "ATE ({}) {:.4} m | rotation {:.3} deg (orientation-aligned {:.3} deg) | RPE {:.4} m | scale {:.4} | matched {}\n",
                 a.alignment,
                 a.ate_rmse_m,
                 a.rotation_rmse_deg,
+                a.rotation_rmse_deg_orientation_aligned,
                 a.rpe_trans_rmse_m,
                 a.scale,
                 a.matched
