@@ -6,7 +6,7 @@ use super::BaBackend;
 use super::linearize::{Linearization, cost, linearize_into, sensor_cost};
 use super::problem::{BaConfig, BaError, BaReport, BaStatus, BaTimings, DbaProblem};
 use super::retract::retract;
-use super::schur::{StepFailure, back_substitute, cholesky_solve, pose_step, reduce};
+use super::schur::{back_substitute, cholesky_solve, pose_step, reduce};
 use std::time::Instant;
 
 /// Milliseconds per second.
@@ -63,15 +63,8 @@ pub fn solve(problem: &mut DbaProblem, config: &BaConfig) -> Result<BaReport, Ba
         timings.solve_ms += ms_since(t);
         let x = match solved {
             Ok(x) => x,
-            Err(StepFailure::NotPositiveDefinite { pivot }) => {
-                status = BaStatus::CholeskyFailed {
-                    iteration: it,
-                    pivot,
-                };
-                break;
-            }
-            Err(StepFailure::NonFinite) => {
-                status = BaStatus::NonFinite { iteration: it };
+            Err(failure) => {
+                status = failure.status(it);
                 break;
             }
         };

@@ -24,8 +24,8 @@ use super::BaBackend;
 use super::linearize::{EdgeGeometry, cost};
 use super::problem::{BaConfig, BaError, BaReport, BaStatus, BaTimings, DbaProblem};
 use super::schur::{
-    PoseIndex, StepFailure, a_v, apply_schur_sums, assemble_pose_blocks, cholesky_solve,
-    depth_is_variable, pose_step, schur_pairs,
+    PoseIndex, a_v, apply_schur_sums, assemble_pose_blocks, cholesky_solve, depth_is_variable,
+    pose_step, schur_pairs,
 };
 use crate::geometry::{Mat6, Vec6};
 use crate::gpu::gpu_data::BaParams;
@@ -356,15 +356,8 @@ pub fn solve(
         timings.solve_ms += ms_since(t);
         let x = match solved {
             Ok(x) => x,
-            Err(StepFailure::NotPositiveDefinite { pivot }) => {
-                status = BaStatus::CholeskyFailed {
-                    iteration: it,
-                    pivot,
-                };
-                break;
-            }
-            Err(StepFailure::NonFinite) => {
-                status = BaStatus::NonFinite { iteration: it };
+            Err(failure) => {
+                status = failure.status(it);
                 break;
             }
         };

@@ -89,6 +89,18 @@ pub enum StepFailure {
     NonFinite,
 }
 
+impl StepFailure {
+    /// The [`super::BaStatus`] of a solve that stopped with this failure at `iteration`.
+    pub fn status(self, iteration: usize) -> super::BaStatus {
+        match self {
+            StepFailure::NotPositiveDefinite { pivot } => {
+                super::BaStatus::CholeskyFailed { iteration, pivot }
+            }
+            StepFailure::NonFinite => super::BaStatus::NonFinite { iteration },
+        }
+    }
+}
+
 /// The reduced pose system and the depth terms needed for back-substitution.
 #[derive(Clone, Debug)]
 pub struct ReducedSystem {
