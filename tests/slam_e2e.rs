@@ -233,3 +233,87 @@ fn keyframe_memory_is_bounded_on_a_longer_sequence() {
         short.frames
     );
 }
+
+/// A dataset whose frames from `fail_at` on cannot be read (a truncated file, say).
+struct FailingDataset {
+    inner: SimDataset,
+    fail_at: usize,
+}
+
+impl Dataset for FailingDataset {
+    fn name(&self) -> &str {
+        "failing-sim"
+    }
+    fn len(&self) -> usize {
+        self.inner.len()
+    }
+    fn intrinsics(&self) -> densa::geometry::Intrinsics {
+        self.inner.intrinsics()
+    }
+    fn image_size(&self) -> (u32, u32) {
+        self.inner.image_size()
+    }
+    fn stereo(&self) -> Option<densa::io::StereoRig> {
+        self.inner.stereo()
+    }
+    fn has_depth(&self) -> bool {
+        true
+    }
+    fn timestamp_secs(&self, i: usize) -> Result<f64, densa::io::DatasetError> {
+        self.inner.timestamp_secs(i)
+    }
+    fn frame(&self, i: usize) -> Result<densa::io::Frame, densa::io::DatasetError> {
+        if i >= self.fail_at {
+            return Err(densa::io::DatasetError::Missing {
+                path: format!("frame_{i:06}.png").into(),
+                what: "image".into(),
+            });
+        }
+        self.inner.frame(i)
+    }
+    fn ground_truth(&self) -> Option<&densa::Trajectory> {
+        self.inner.ground_truth()
+    }
+}
+
+/// A run that fails midway keeps what it computed: every output is written, the trajectory
+/// covers the frames before the failure, and the summary says partial and why.
+#[test]
+fn a_failure_midway_leaves_a_partial_trajectory() {
+    let scene = SimScene::new(&SimConfig {
+        width: 160,
+        height: 120,
+        frames: 20,
+        supersample: false,
+        ..SimConfig::default()
+    })
+    .unwrap();
+    let ds = FailingDataset {
+        inner: SimDataset::new(scene, false),
+        fail_at: 12,
+    };
+    let mut config = SlamConfig::default();
+    config.input.resize = InputResize::None;
+    let dir = tempfile::tempdir().unwrap();
+    let options = RunOptions {
+        mode: SlamMode::Rgbd,
+        config,
+        out: dir.path().to_path_buf(),
+        backend: "cpu".into(),
+        adapter: None,
+    };
+    let (summary, _) = run_dataset(&ds, &options, |_| {}).unwrap();
+    assert!(summary.partial);
+    let reason = summary.stop_reason.clone().unwrap();
+    assert!(
+        reason.contains("frame 12") && reason.contains("frame_000012.png"),
+        "{reason}"
+    );
+    assert_eq!(summary.frames, 12);
+    let traj = densa::Trajectory::read_tum(&dir.path().join("trajectory.tum")).unwrap();
+    assert_eq!(traj.len(), 12);
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("summary.json")).unwrap())
+            .unwrap();
+    assert_eq!(json["partial"], true);
+}
