@@ -35,7 +35,6 @@ use super::{
     level_shape,
 };
 use crate::gpu::gpu_data::{CorrAltParams, CorrPoolParams, CorrSampleParams, CorrVolumeParams};
-use crate::gpu::pipeline::create_bind_group_layout;
 use crate::gpu::{
     BindingKind, ComputeKernel, GpuBuffer, GpuContext, GpuError, GpuTimer, KernelSpec, ShaderId,
     UniformBuffer, dispatch_size, dispatch_size_2d,
@@ -167,9 +166,7 @@ pub const CORR_ALT: KernelSpec = KernelSpec {
 /// is a pipeline-override constant.
 #[derive(Debug)]
 struct VolumeKernel {
-    name: String,
-    bgl: wgpu::BindGroupLayout,
-    pipeline: wgpu::ComputePipeline,
+    kernel: ComputeKernel,
     workgroup: [u32; 2],
 }
 
@@ -197,44 +194,17 @@ impl VolumeKernel {
         let shader = ctx.kernels.shader(ctx, spec.shader)?;
         spec.check(&shader.naga, &shader.info)?;
         let name = format!("{}[{wx}x{wy}]", spec.name());
-        let bgl = create_bind_group_layout(ctx, &name, spec.bindings)?;
-        let label = format!("cp:{name}");
         let constants = [("WG_X", f64::from(wx)), ("WG_Y", f64::from(wy))];
-        let pipeline = ctx.scoped(&label, || {
-            let layout = ctx
-                .device
-                .create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
-                    label: Some(&format!("pl:{name}")),
-                    bind_group_layouts: &[Some(&bgl)],
-                    immediate_size: 0,
-                });
-            ctx.device
-                .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-                    label: Some(&label),
-                    layout: Some(&layout),
-                    module: &shader.module,
-                    entry_point: Some(spec.entry),
-                    compilation_options: wgpu::PipelineCompilationOptions {
-                        constants: &constants,
-                        zero_initialize_workgroup_memory: true,
-                    },
-                    cache: None,
-                })
-        })?;
-        Ok(Self {
-            name,
-            bgl,
-            pipeline,
-            workgroup,
-        })
-    }
-
-    fn bind_group(
-        &self,
-        ctx: &GpuContext,
-        buffers: &[&wgpu::Buffer],
-    ) -> Result<wgpu::BindGroup, GpuError> {
-        crate::gpu::pipeline::create_bind_group(ctx, &self.name, &self.bgl, buffers)
+        let kernel = ComputeKernel::with_constants(
+            ctx,
+            &name,
+            &shader.module,
+            spec.entry,
+            spec.bindings,
+            [wx, wy, 1],
+            &constants,
+        )?;
+        Ok(Self { kernel, workgroup })
     }
 }
 
@@ -557,7 +527,7 @@ impl<'a> GpuCorr<'a> {
                 dispatch_size(blocks, wy, self.max_wg())?,
                 dispatch_size(ne as u64, 1, self.max_wg())?,
             ];
-            let bg = self.volume.bind_group(
+            let bg = self.volume.kernel.bind_group(
                 ctx,
                 &[
                     vparams.buffer(),
@@ -572,10 +542,10 @@ impl<'a> GpuCorr<'a> {
                     .as_ref()
                     .and_then(|t| t.pass_writes((ci * levels) as u32));
                 let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                    label: Some(&self.volume.name),
+                    label: Some(self.volume.kernel.name()),
                     timestamp_writes: tw,
                 });
-                pass.set_pipeline(&self.volume.pipeline);
+                pass.set_pipeline(&self.volume.kernel.pipeline);
                 pass.set_bind_group(0, &bg, &[]);
                 pass.dispatch_workgroups(groups[0], groups[1], groups[2]);
             }

@@ -139,6 +139,20 @@ impl ComputeKernel {
         bindings: &[BindingKind],
         workgroup_size: [u32; 3],
     ) -> Result<Self, GpuError> {
+        Self::with_constants(ctx, name, module, entry, bindings, workgroup_size, &[])
+    }
+
+    /// Like [`ComputeKernel::new`], with values for the shader's `override` constants
+    /// (`workgroup_size` must be the size those constants give).
+    pub fn with_constants(
+        ctx: &GpuContext,
+        name: &str,
+        module: &wgpu::ShaderModule,
+        entry: &str,
+        bindings: &[BindingKind],
+        workgroup_size: [u32; 3],
+        constants: &[(&str, f64)],
+    ) -> Result<Self, GpuError> {
         let bgl = create_bind_group_layout(ctx, name, bindings)?;
         let label = format!("cp:{name}");
         let pipeline = ctx.scoped(&label, || {
@@ -155,7 +169,10 @@ impl ComputeKernel {
                     layout: Some(&layout),
                     module,
                     entry_point: Some(entry),
-                    compilation_options: wgpu::PipelineCompilationOptions::default(),
+                    compilation_options: wgpu::PipelineCompilationOptions {
+                        constants,
+                        zero_initialize_workgroup_memory: true,
+                    },
                     cache: None,
                 })
         })?;
