@@ -27,6 +27,7 @@ pub mod gpu;
 pub mod graph;
 pub mod io;
 pub mod net;
+pub mod prior;
 pub mod sim;
 pub mod slam;
 pub mod traj_filler;
