@@ -6,7 +6,7 @@
 //   X = [(x − cx)/fx, (y − cy)/fy, 1, d], q = G_ij X (rows of [R | t] in edge_geo),
 //   K = proj'(q) [d I | −q^] (2x6), J_z = proj'(q) t, r = target − proj(q),
 //   W = diag(w) · huber factor; per pixel e_K = Kᵀ W J_z, c = J_zᵀ W J_z, w = J_zᵀ W r.
-// The workgroup tree-reduces Kᵀ W K (upper triangle), Kᵀ W r and the robust cost into
+// The workgroup sums Kᵀ W K (upper triangle), Kᵀ W r and the robust cost into
 // partials[e, g, 0..28] (no atomics); ba_accum.wgsl then sums over g.
 
 // BaParams and the BA_* layout constants come from the common/ba_params.wgsl prelude.
@@ -26,8 +26,6 @@
 @group(0) @binding(6) var<storage, read_write> pixel_out: array<f32>;
 // [E, G, 28] per-workgroup partial sums.
 @group(0) @binding(7) var<storage, read_write> partials: array<f32>;
-
-var<workgroup> shared_acc: array<array<f32, 28>, 64>;
 
 @compute @workgroup_size(64)
 fn ba_linearize(
@@ -113,17 +111,9 @@ fn ba_linearize(
             pixel_out[out_base + 7u] = wz;
         }
     }
-    shared_acc[lid] = acc;
-    workgroupBarrier();
-    for (var stride = BA_WG_SIZE / 2u; stride > 0u; stride = stride / 2u) {
-        if (lid < stride) {
-            for (var k = 0u; k < BA_BLOCK_LEN; k++) {
-                shared_acc[lid][k] += shared_acc[lid + stride][k];
-            }
-        }
-        workgroupBarrier();
-    }
+    // Workgroup sum (common/reduce_tree.wgsl or common/reduce_subgroup.wgsl).
+    wg_sum_28(lid, acc);
     if (lid < BA_BLOCK_LEN) {
-        partials[(e * params.groups + g) * BA_BLOCK_LEN + lid] = shared_acc[0][lid];
+        partials[(e * params.groups + g) * BA_BLOCK_LEN + lid] = red_28[0][lid];
     }
 }

@@ -2,7 +2,7 @@
 // (DROID-SLAM §3.3): for each pair (a, b), a <= b, of edges out of the same source frame,
 //   M_ab = Σ_p e_K,a e_K,bᵀ / C_p   (6x6),   r_a = Σ_p e_K,a w_p / C_p   (6)
 // over pixels with C_p > 0. One workgroup per pair: threads stride over the pixels, then a
-// workgroup tree reduction (no atomics). The host maps M_ab to pose blocks A_sᵀ M_ab A_t in
+// workgroup sum (no atomics). The host maps M_ab to pose blocks A_sᵀ M_ab A_t in
 // f64 and subtracts them from B (src/ba/schur.rs, apply_schur_sums).
 
 // BaParams and the BA_* layout constants come from the common/ba_params.wgsl prelude.
@@ -18,8 +18,6 @@
 @group(0) @binding(4) var<storage, read> cw: array<f32>;
 // [P, 42] M_ab (row-major), r_a.
 @group(0) @binding(5) var<storage, read_write> pair_out: array<f32>;
-
-var<workgroup> shared_acc: array<array<f32, 42>, 64>;
 
 @compute @workgroup_size(64)
 fn ba_schur_pairs(
@@ -48,17 +46,9 @@ fn ba_schur_pairs(
             }
         }
     }
-    shared_acc[lid] = acc;
-    workgroupBarrier();
-    for (var stride = BA_WG_SIZE / 2u; stride > 0u; stride = stride / 2u) {
-        if (lid < stride) {
-            for (var k = 0u; k < BA_PAIR_LEN; k++) {
-                shared_acc[lid][k] += shared_acc[lid + stride][k];
-            }
-        }
-        workgroupBarrier();
-    }
+    // Workgroup sum (common/reduce_tree.wgsl or common/reduce_subgroup.wgsl).
+    wg_sum_42(lid, acc);
     if (lid < BA_PAIR_LEN) {
-        pair_out[pair * BA_PAIR_LEN + lid] = shared_acc[0][lid];
+        pair_out[pair * BA_PAIR_LEN + lid] = red_42[0][lid];
     }
 }

@@ -2,7 +2,7 @@
 //! adapter unless `DENSA_REQUIRE_GPU=1`; on lavapipe:
 //! `VK_DRIVER_FILES=/usr/share/vulkan/icd.d/lvp_icd.x86_64.json DENSA_REQUIRE_GPU=1 cargo test --test ba_gpu`.
 
-use densa::ba::gpu::WgpuBackend;
+use densa::ba::gpu::{Reduction, WgpuBackend};
 use densa::ba::synthetic::{self, SyntheticBa, SyntheticOptions};
 use densa::ba::{BaBackend, BaConfig, BaStatus, CpuBackend, DbaProblem, Edge};
 use densa::gpu::test_support::context_or_skip;
@@ -56,7 +56,18 @@ fn gpu_steps_match_cpu_steps() {
     let Some(ctx) = context_or_skip("gpu_steps_match_cpu_steps") else {
         return;
     };
-    let gpu = WgpuBackend::new(&ctx);
+    // Both workgroup reductions; the subgroup one wherever the adapter has SUBGROUP
+    // (lavapipe does, with subgroups of 8).
+    let mut reductions = vec![Reduction::Tree];
+    if ctx.has_features(wgpu::Features::SUBGROUP) {
+        reductions.push(Reduction::Subgroup);
+    } else {
+        assert!(
+            Reduction::Subgroup.resolve(&ctx).is_err(),
+            "an explicit subgroup reduction must be refused without SUBGROUP"
+        );
+        println!("adapter has no SUBGROUP: the subgroup reduction is not exercised");
+    }
     let cases = [
         (
             "stereo",
@@ -82,7 +93,13 @@ fn gpu_steps_match_cpu_steps() {
             },
         ),
     ];
-    for (label, options) in cases {
+    for (reduction, (label, options)) in reductions
+        .iter()
+        .flat_map(|r| cases.iter().map(move |c| (*r, c.clone())))
+    {
+        let gpu = WgpuBackend::with_reduction(&ctx, reduction);
+        let label = format!("{label} ({})", reduction.as_str());
+        let label = label.as_str();
         for config in [
             BaConfig {
                 iterations: 1,

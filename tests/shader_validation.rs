@@ -51,8 +51,10 @@ fn preludes_validate_on_their_own() {
     for prelude in Prelude::ALL {
         let (module, _) = validate_source(prelude.file_name(), prelude.source())
             .unwrap_or_else(|e| panic!("{e}"));
+        // Workgroup scratch (the reduction preludes) is allowed; resource bindings are not.
         assert!(
-            module.entry_points.is_empty() && module.global_variables.is_empty(),
+            module.entry_points.is_empty()
+                && module.global_variables.iter().all(|(_, v)| v.binding.is_none()),
             "{}: preludes must be include-only (no entry points or bindings)",
             prelude.file_name()
         );

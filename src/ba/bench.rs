@@ -11,6 +11,7 @@
 //! why.
 
 use super::cpu::solve;
+use super::gpu::Reduction;
 use super::problem::{BaConfig, BaError, BaTimings, DbaProblem};
 use super::synthetic::{self, SyntheticOptions};
 use crate::gpu::{GpuContext, GpuOptions};
@@ -90,6 +91,8 @@ pub struct StageSplit {
     pub solve_ms: f64,
     /// Back-substitution and retraction.
     pub backsub_ms: f64,
+    /// Part of `reduce_ms` spent mapping edge blocks to pose-pair blocks on the host (f64).
+    pub host_assemble_ms: f64,
 }
 
 /// Timings of one case, milliseconds per Gauss–Newton iteration.
@@ -108,6 +111,12 @@ pub struct BaBenchCaseReport {
     pub gpu_ms_per_iter: Option<f64>,
     /// The wgpu backend's split per iteration.
     pub gpu_split: Option<StageSplit>,
+    /// The workgroup reduction `gpu_ms_per_iter` used (`subgroup` where the adapter has
+    /// `SUBGROUP`, else `tree`).
+    pub gpu_reduction: Option<String>,
+    /// Wall time per iteration with the portable tree reduction, when `gpu_ms_per_iter` used
+    /// the subgroup one (measured in the same run, for the ratio).
+    pub gpu_tree_ms_per_iter: Option<f64>,
     /// Linearisation per iteration (CPU).
     pub linearize_ms: f64,
     /// Block sums and Schur complement per iteration (CPU).
@@ -147,13 +156,14 @@ impl BaBenchReport {
     /// A plain-text table of the cases.
     pub fn table(&self) -> String {
         let mut s = format!(
-            "adapter: {}\ncpu threads: {}\n{:>6} {:>7} {:>6} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10}\n",
+            "adapter: {}\ncpu threads: {}\n{:>6} {:>7} {:>6} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10}\n",
             self.adapter,
             self.cpu_threads,
             "frames",
             "grid",
             "edges",
             "gpu ms/it",
+            "gpu tree",
             "cpu ms/it",
             "cpu stages",
             "linearize",
@@ -163,11 +173,13 @@ impl BaBenchReport {
         );
         for c in &self.cases {
             s.push_str(&format!(
-                "{:>6} {:>7} {:>6} {:>10} {:>10.3} {:>10.3} {:>10.3} {:>10.3} {:>10.3} {:>10.3}\n",
+                "{:>6} {:>7} {:>6} {:>10} {:>10} {:>10.3} {:>10.3} {:>10.3} {:>10.3} {:>10.3} {:>10.3}\n",
                 c.case.frames,
                 format!("{}x{}", c.case.width, c.case.height),
                 c.edges,
                 c.gpu_ms_per_iter
+                    .map_or_else(|| "-".to_string(), |g| format!("{g:.3}")),
+                c.gpu_tree_ms_per_iter
                     .map_or_else(|| "-".to_string(), |g| format!("{g:.3}")),
                 c.cpu_ms_per_iter,
                 c.cpu_stage_ms_per_iter,
@@ -194,8 +206,14 @@ fn time_solves(
 ) -> Result<(f64, StageSplit), BaError> {
     // One untimed warm-up solve (allocator, thread pool, pipeline cache).
     run(&mut problem.clone())?;
-    let (mut wall, mut lin, mut red, mut sol, mut back) =
-        (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let (mut wall, mut lin, mut red, mut sol, mut back, mut host) = (
+        Vec::new(),
+        Vec::new(),
+        Vec::new(),
+        Vec::new(),
+        Vec::new(),
+        Vec::new(),
+    );
     for _ in 0..repeats {
         let mut p = problem.clone();
         let t = Instant::now();
@@ -206,6 +224,7 @@ fn time_solves(
         red.push(timings.reduce_ms / it);
         sol.push(timings.solve_ms / it);
         back.push(timings.backsub_ms / it);
+        host.push(timings.host_assemble_ms / it);
     }
     Ok((
         median(&mut wall),
@@ -214,6 +233,7 @@ fn time_solves(
             reduce_ms: median(&mut red),
             solve_ms: median(&mut sol),
             backsub_ms: median(&mut back),
+            host_assemble_ms: median(&mut host),
         },
     ))
 }
@@ -266,11 +286,23 @@ pub fn run(options: &BaBenchOptions) -> Result<BaBenchReport, BaError> {
         let (cpu_ms, cpu) = time_solves(&s.problem, options.repeats, |p| {
             solve(p, &config).map(|r| (r.iterations, r.timings))
         })?;
-        let gpu = match &ctx {
-            Some(ctx) => Some(time_solves(&s.problem, options.repeats, |p| {
-                super::gpu::solve(ctx, p, &config).map(|r| (r.iterations, r.timings))
-            })?),
-            None => None,
+        let time_gpu = |ctx: &GpuContext, reduction: Reduction| {
+            time_solves(&s.problem, options.repeats, |p| {
+                super::gpu::solve_with(ctx, p, &config, reduction)
+                    .map(|r| (r.iterations, r.timings))
+            })
+        };
+        let (gpu, gpu_reduction, gpu_tree) = match &ctx {
+            Some(ctx) => {
+                let reduction = Reduction::Auto.resolve(ctx)?;
+                let gpu = time_gpu(ctx, reduction)?;
+                let tree = match reduction {
+                    Reduction::Subgroup => Some(time_gpu(ctx, Reduction::Tree)?.0),
+                    _ => None,
+                };
+                (Some(gpu), Some(reduction.as_str().to_string()), tree)
+            }
+            None => (None, None, None),
         };
         cases.push(BaBenchCaseReport {
             case: *case,
@@ -279,6 +311,8 @@ pub fn run(options: &BaBenchOptions) -> Result<BaBenchReport, BaError> {
             cpu_stage_ms_per_iter: cpu.linearize_ms + cpu.reduce_ms + cpu.solve_ms + cpu.backsub_ms,
             gpu_ms_per_iter: gpu.map(|g| g.0),
             gpu_split: gpu.map(|g| g.1),
+            gpu_reduction,
+            gpu_tree_ms_per_iter: gpu_tree,
             linearize_ms: cpu.linearize_ms,
             reduce_ms: cpu.reduce_ms,
             solve_ms: cpu.solve_ms,

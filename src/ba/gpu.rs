@@ -4,7 +4,7 @@
 //! Per iteration (buffers keep the `[E, H, W, …]` layouts of [`super::problem`]):
 //! 1. host (f64 → f32): per-edge `[R | t]` of `G_ij = C G_j G_i⁻¹`;
 //! 2. `ba_linearize.wgsl`: residuals, `K`, `J_z`, per-pixel `e_K, c, w`, and per-workgroup
-//!    partial sums of `H_K`, `v_K`, cost (tree reduction in workgroup memory);
+//!    partial sums of `H_K`, `v_K`, cost (workgroup sums, see [`Reduction`]);
 //! 3. `ba_accum.wgsl`: per-edge blocks = Σ of the partials (a fixed-order gather, no atomics);
 //! 4. `ba_depth.wgsl`: `C`, `w` per source pixel, gathered over the frame's edges via CSR;
 //! 5. `ba_schur.wgsl`: `M_ab`, `r_a` per pair of edges out of the same frame;
@@ -16,8 +16,10 @@
 //!    the poses are retracted on the host in f64 (`G ← Exp(Δξ) G`).
 //!
 //! The costs in [`super::BaReport`] are evaluated in f64 on the host
-//! ([`super::linearize::cost`]). All reductions use workgroup memory, never float atomics;
-//! subgroup operations are not used yet. Differentiation ([`super::grad`]) is CPU only.
+//! ([`super::linearize::cost`]). No reduction uses float atomics: the workgroup sums of steps 2
+//! and 5 are a tree in workgroup memory, or `subgroupAdd` where the adapter has
+//! `wgpu::Features::SUBGROUP` ([`Reduction`]; the WGSL is `shaders/common/reduce_*.wgsl`).
+//! Differentiation ([`super::grad`]) is CPU only.
 //! Agreement with the CPU backend is tested in `tests/ba_gpu.rs` (f32 tolerances).
 
 use super::BaBackend;
@@ -51,6 +53,11 @@ pub const BA_LINEARIZE: KernelSpec = KernelSpec {
     entry: "ba_linearize",
     bindings: &[U, R, R, R, R, R, RW, RW],
 };
+/// `ba_linearize.wgsl:ba_linearize` with the subgroup reduction.
+pub const BA_LINEARIZE_SUBGROUP: KernelSpec = KernelSpec {
+    shader: ShaderId::BaLinearizeSubgroup,
+    ..BA_LINEARIZE
+};
 /// `ba_accum.wgsl:ba_accum_edges`.
 pub const BA_ACCUM: KernelSpec = KernelSpec {
     shader: ShaderId::BaAccum,
@@ -69,6 +76,11 @@ pub const BA_SCHUR: KernelSpec = KernelSpec {
     entry: "ba_schur_pairs",
     bindings: &[U, R, R, R, R, RW],
 };
+/// `ba_schur.wgsl:ba_schur_pairs` with the subgroup reduction.
+pub const BA_SCHUR_SUBGROUP: KernelSpec = KernelSpec {
+    shader: ShaderId::BaSchurSubgroup,
+    ..BA_SCHUR
+};
 /// `ba_backsub.wgsl:ba_backsub`.
 pub const BA_BACKSUB: KernelSpec = KernelSpec {
     shader: ShaderId::BaBacksub,
@@ -76,16 +88,64 @@ pub const BA_BACKSUB: KernelSpec = KernelSpec {
     bindings: &[U, R, R, R, R, RW, RW],
 };
 
+/// How the kernels sum over a workgroup.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Reduction {
+    /// `subgroupAdd` where the adapter has `SUBGROUP`, else the tree.
+    #[default]
+    Auto,
+    /// A tree in workgroup memory (portable; 7 barriers).
+    Tree,
+    /// `subgroupAdd` per subgroup, then one fixed-order pass (2 barriers); an error on an
+    /// adapter without `SUBGROUP`.
+    Subgroup,
+}
+
+impl Reduction {
+    /// The concrete choice on `ctx` (never `Auto`).
+    pub fn resolve(self, ctx: &GpuContext) -> Result<Reduction, BaError> {
+        let has = ctx.has_features(wgpu::Features::SUBGROUP);
+        match self {
+            Self::Auto if has => Ok(Self::Subgroup),
+            Self::Auto => Ok(Self::Tree),
+            Self::Subgroup if !has => Err(BaError::Gpu(crate::gpu::GpuError::MissingFeatures {
+                adapter: ctx.info.name.clone(),
+                missing: "SUBGROUP".into(),
+            })),
+            other => Ok(other),
+        }
+    }
+
+    /// `tree` or `subgroup` (`auto` before [`Self::resolve`]).
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Self::Auto => "auto",
+            Self::Tree => "tree",
+            Self::Subgroup => "subgroup",
+        }
+    }
+}
+
 /// The wgpu backend on a device context.
 #[derive(Debug)]
 pub struct WgpuBackend<'a> {
     ctx: &'a GpuContext,
+    reduction: Reduction,
 }
 
 impl<'a> WgpuBackend<'a> {
-    /// The backend on `ctx` (pipelines are built on first use and cached in the context).
+    /// The backend on `ctx` (pipelines are built on first use and cached in the context),
+    /// with [`Reduction::Auto`].
     pub fn new(ctx: &'a GpuContext) -> Self {
-        Self { ctx }
+        Self {
+            ctx,
+            reduction: Reduction::Auto,
+        }
+    }
+
+    /// The same with an explicit workgroup reduction.
+    pub fn with_reduction(ctx: &'a GpuContext, reduction: Reduction) -> Self {
+        Self { ctx, reduction }
     }
 }
 
@@ -95,7 +155,7 @@ impl BaBackend for WgpuBackend<'_> {
     }
 
     fn solve(&self, problem: &mut DbaProblem, config: &BaConfig) -> Result<BaReport, BaError> {
-        solve(self.ctx, problem, config)
+        solve_with(self.ctx, problem, config, self.reduction)
     }
 }
 
@@ -138,6 +198,17 @@ pub fn solve(
     problem: &mut DbaProblem,
     config: &BaConfig,
 ) -> Result<BaReport, BaError> {
+    solve_with(ctx, problem, config, Reduction::Auto)
+}
+
+/// [`solve`] with an explicit workgroup [`Reduction`].
+pub fn solve_with(
+    ctx: &GpuContext,
+    problem: &mut DbaProblem,
+    config: &BaConfig,
+    reduction: Reduction,
+) -> Result<BaReport, BaError> {
+    let subgroup = reduction.resolve(ctx)? == Reduction::Subgroup;
     problem.validate()?;
     config.validate()?;
     let n = problem.num_frames();
@@ -233,10 +304,15 @@ pub fn solve(
     let edge_y = GpuBuffer::<f32>::zeroed(ctx, "ba edge_y", ne * 6)?;
     let delta = GpuBuffer::<f32>::zeroed(ctx, "ba delta", n * hw)?;
 
-    let lin_k = ctx.kernels.kernel(ctx, &BA_LINEARIZE)?;
+    let (lin_spec, schur_spec) = if subgroup {
+        (&BA_LINEARIZE_SUBGROUP, &BA_SCHUR_SUBGROUP)
+    } else {
+        (&BA_LINEARIZE, &BA_SCHUR)
+    };
+    let lin_k = ctx.kernels.kernel(ctx, lin_spec)?;
     let accum_k = ctx.kernels.kernel(ctx, &BA_ACCUM)?;
     let depth_k = ctx.kernels.kernel(ctx, &BA_DEPTH)?;
-    let schur_k = ctx.kernels.kernel(ctx, &BA_SCHUR)?;
+    let schur_k = ctx.kernels.kernel(ctx, schur_spec)?;
     let backsub_k = ctx.kernels.kernel(ctx, &BA_BACKSUB)?;
 
     let initial_cost = cost(problem, config);
@@ -327,6 +403,12 @@ pub fn solve(
             )?;
         }
         let block_data = blocks.read(ctx)?;
+        let pair_data = if pairs.is_empty() {
+            Vec::new()
+        } else {
+            pair_out.read(ctx)?
+        };
+        let t_host = Instant::now();
         let edge_blocks: Vec<(Mat6, Vec6)> = block_data
             .chunks_exact(BLOCK_LEN)
             .map(unpack_block)
@@ -334,7 +416,6 @@ pub fn solve(
         let (mut s, mut rhs) =
             assemble_pose_blocks(problem, config, &index, &geometry, &edge_blocks);
         if !pairs.is_empty() {
-            let pair_data = pair_out.read(ctx)?;
             let mut sums = Vec::with_capacity(pairs.len());
             let mut edge_rhs = Vec::new();
             for (&(a, b), d) in pairs.iter().zip(pair_data.chunks_exact(PAIR_LEN)) {
@@ -349,6 +430,7 @@ pub fn solve(
                 problem, &index, &geometry, &sums, &edge_rhs, &mut s, &mut rhs,
             );
         }
+        timings.host_assemble_ms += ms_since(t_host);
         timings.reduce_ms += ms_since(t);
 
         let t = Instant::now();

@@ -483,6 +483,10 @@ pub struct BaTimings {
     pub solve_ms: f64,
     /// Depth back-substitution and retraction of poses and depths.
     pub backsub_ms: f64,
+    /// Part of `reduce_ms` spent on the host mapping edge blocks to pose-pair blocks in f64
+    /// (`A_aᵀ H_K A_b`, `A_sᵀ M_ab A_t`; the wgpu backend only, 0 on the CPU backend where the
+    /// mapping is fused with the sums).
+    pub host_assemble_ms: f64,
 }
 
 /// The outcome of one solve.

@@ -37,11 +37,23 @@ pub enum Prelude {
     F16,
     /// `common/ba_params.wgsl`: the BA kernels' uniform parameters and layout constants.
     BaParams,
+    /// `common/reduce_tree.wgsl`: workgroup sums through a tree in workgroup memory.
+    ReduceTree,
+    /// `common/reduce_subgroup.wgsl`: the same sums through `subgroupAdd` (needs
+    /// `wgpu::Features::SUBGROUP`).
+    ReduceSubgroup,
 }
 
 impl Prelude {
     /// Every prelude.
-    pub const ALL: [Prelude; 4] = [Self::Se3, Self::Proj, Self::F16, Self::BaParams];
+    pub const ALL: [Prelude; 6] = [
+        Self::Se3,
+        Self::Proj,
+        Self::F16,
+        Self::BaParams,
+        Self::ReduceTree,
+        Self::ReduceSubgroup,
+    ];
 
     /// File name relative to `shaders/`.
     pub fn file_name(&self) -> &'static str {
@@ -50,6 +62,8 @@ impl Prelude {
             Self::Proj => "common/proj.wgsl",
             Self::F16 => "common/f16.wgsl",
             Self::BaParams => "common/ba_params.wgsl",
+            Self::ReduceTree => "common/reduce_tree.wgsl",
+            Self::ReduceSubgroup => "common/reduce_subgroup.wgsl",
         }
     }
 
@@ -60,6 +74,8 @@ impl Prelude {
             Self::Proj => include_str!("../../shaders/common/proj.wgsl"),
             Self::F16 => include_str!("../../shaders/common/f16.wgsl"),
             Self::BaParams => include_str!("../../shaders/common/ba_params.wgsl"),
+            Self::ReduceTree => include_str!("../../shaders/common/reduce_tree.wgsl"),
+            Self::ReduceSubgroup => include_str!("../../shaders/common/reduce_subgroup.wgsl"),
         }
     }
 }
@@ -77,30 +93,37 @@ pub enum ShaderId {
     CorrSample,
     /// `corr_alt.wgsl`: feature-map pooling and the on-the-fly correlation lookup.
     CorrAlt,
-    /// `ba_linearize.wgsl`: dense-BA residuals, Jacobians and per-workgroup block sums.
+    /// `ba_linearize.wgsl`: dense-BA residuals, Jacobians and per-workgroup block sums
+    /// (tree reduction).
     BaLinearize,
+    /// `ba_linearize.wgsl` with the subgroup reduction prelude.
+    BaLinearizeSubgroup,
     /// `ba_accum.wgsl`: dense-BA per-edge blocks from the partial sums.
     BaAccum,
     /// `ba_depth.wgsl`: dense-BA depth terms `C`, `w` per source pixel (CSR gather).
     BaDepth,
-    /// `ba_schur.wgsl`: dense-BA Schur-complement pixel sums per edge pair.
+    /// `ba_schur.wgsl`: dense-BA Schur-complement pixel sums per edge pair (tree reduction).
     BaSchur,
+    /// `ba_schur.wgsl` with the subgroup reduction prelude.
+    BaSchurSubgroup,
     /// `ba_backsub.wgsl`: dense-BA depth back-substitution and retraction.
     BaBacksub,
 }
 
 impl ShaderId {
     /// Every shader.
-    pub const ALL: [ShaderId; 10] = [
+    pub const ALL: [ShaderId; 12] = [
         Self::GeometryCheck,
         Self::CorrVolume,
         Self::CorrPool,
         Self::CorrSample,
         Self::CorrAlt,
         Self::BaLinearize,
+        Self::BaLinearizeSubgroup,
         Self::BaAccum,
         Self::BaDepth,
         Self::BaSchur,
+        Self::BaSchurSubgroup,
         Self::BaBacksub,
     ];
 
@@ -112,10 +135,10 @@ impl ShaderId {
             Self::CorrPool => "corr_pool.wgsl",
             Self::CorrSample => "corr_sample.wgsl",
             Self::CorrAlt => "corr_alt.wgsl",
-            Self::BaLinearize => "ba_linearize.wgsl",
+            Self::BaLinearize | Self::BaLinearizeSubgroup => "ba_linearize.wgsl",
             Self::BaAccum => "ba_accum.wgsl",
             Self::BaDepth => "ba_depth.wgsl",
-            Self::BaSchur => "ba_schur.wgsl",
+            Self::BaSchur | Self::BaSchurSubgroup => "ba_schur.wgsl",
             Self::BaBacksub => "ba_backsub.wgsl",
         }
     }
@@ -128,10 +151,12 @@ impl ShaderId {
             Self::CorrPool => include_str!("../../shaders/corr_pool.wgsl"),
             Self::CorrSample => include_str!("../../shaders/corr_sample.wgsl"),
             Self::CorrAlt => include_str!("../../shaders/corr_alt.wgsl"),
-            Self::BaLinearize => include_str!("../../shaders/ba_linearize.wgsl"),
+            Self::BaLinearize | Self::BaLinearizeSubgroup => {
+                include_str!("../../shaders/ba_linearize.wgsl")
+            }
             Self::BaAccum => include_str!("../../shaders/ba_accum.wgsl"),
             Self::BaDepth => include_str!("../../shaders/ba_depth.wgsl"),
-            Self::BaSchur => include_str!("../../shaders/ba_schur.wgsl"),
+            Self::BaSchur | Self::BaSchurSubgroup => include_str!("../../shaders/ba_schur.wgsl"),
             Self::BaBacksub => include_str!("../../shaders/ba_backsub.wgsl"),
         }
     }
@@ -142,9 +167,11 @@ impl ShaderId {
             Self::GeometryCheck => &[Prelude::Se3, Prelude::Proj],
             Self::CorrVolume | Self::CorrPool | Self::CorrSample => &[Prelude::F16],
             Self::CorrAlt => &[],
-            Self::BaLinearize | Self::BaAccum | Self::BaDepth | Self::BaSchur | Self::BaBacksub => {
-                &[Prelude::BaParams]
+            Self::BaLinearize | Self::BaSchur => &[Prelude::BaParams, Prelude::ReduceTree],
+            Self::BaLinearizeSubgroup | Self::BaSchurSubgroup => {
+                &[Prelude::BaParams, Prelude::ReduceSubgroup]
             }
+            Self::BaAccum | Self::BaDepth | Self::BaBacksub => &[Prelude::BaParams],
         }
     }
 }
