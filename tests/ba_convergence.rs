@@ -222,6 +222,31 @@ fn stereo_with_low_weight_outliers_and_huber_converges() {
 
 #[test]
 fn rgbd_with_low_weight_outliers_and_huber_converges() {
+    // densa's default depth weight (config::DENSA_RGBD_ALPHA): every depth within tolerance.
+    let options = SyntheticOptions {
+        rgbd_alpha: Some(densa::config::DENSA_RGBD_ALPHA),
+        ..SyntheticOptions::default()
+    };
+    let config = BaConfig {
+        huber_px: Some(OUTLIER_HUBER_PX),
+        ..BaConfig::default()
+    };
+    run_case(
+        options,
+        config,
+        Some((OUTLIER_FRACTION, OUTLIER_WEIGHT)),
+        false,
+        false,
+        "rgbd + outliers",
+    );
+}
+
+#[test]
+fn rgbd_with_droid_alpha_and_outliers_keeps_the_bulk() {
+    // DROID's weak depth weight (α = 0.05): the few pixels whose edges are mostly replaced by
+    // outliers are held only by the weak sensor term against the outliers' pull, which leaves
+    // a bias of several percent there (a property of the energy: with densa's α above the
+    // same pixels are within 0.05 %). Checked at the 99th percentile; the maximum is printed.
     let options = SyntheticOptions {
         rgbd_alpha: Some(densa::ba::problem::DROID_RGBD_ALPHA),
         ..SyntheticOptions::default()
@@ -235,10 +260,8 @@ fn rgbd_with_low_weight_outliers_and_huber_converges() {
         config,
         Some((OUTLIER_FRACTION, OUTLIER_WEIGHT)),
         false,
-        // A few weakly observed pixels keep a bias of several percent: checked at the 99th
-        // percentile (the maximum is printed).
         true,
-        "rgbd + outliers",
+        "rgbd (DROID alpha) + outliers",
     );
 }
 
