@@ -5,9 +5,14 @@
 //! subset: CPU volume, pooling, lookup and on-the-fly lookup at 8 edges of 48×64, the lookup
 //! at 32 edges, and the GPU volume / lookup when an adapter works (wall time per call,
 //! including submit and readback; the report above gives GPU timestamp times).
+//!
+//! Environment: `DENSA_CORR_BENCH_SHAPES=32x48x64,1x30x40` (report shapes),
+//! `DENSA_CORR_BENCH_REPEATS=N`, `DENSA_CORR_BENCH_GPU=0` (CPU only),
+//! `DENSA_CORR_BENCH_SWEEP=0` (no volume-kernel sweep), `DENSA_CORR_BENCH_CRITERION=0` (the
+//! report only).
 
 use criterion::{BenchmarkId, Criterion, Throughput};
-use densa::corr::bench::{BenchOptions, bench_coords, run};
+use densa::corr::bench::{BenchOptions, bench_coords, parse_shapes, run};
 use densa::corr::{
     CorrBackend, CorrConfig, CorrPyramid, CpuCorr, Edge, FeatureMaps, GpuCorr, GpuCorrOptions,
     reference,
@@ -27,11 +32,36 @@ fn edges(n: usize) -> Vec<Edge> {
         .collect()
 }
 
+/// True when the environment variable `name` is set to `0`.
+fn env_off(name: &str) -> bool {
+    std::env::var(name).is_ok_and(|v| v.trim() == "0")
+}
+
 fn print_report() {
-    if std::env::var("DENSA_CORR_BENCH_REPORT").is_ok_and(|v| v.trim() == "0") {
+    if env_off("DENSA_CORR_BENCH_REPORT") {
         return;
     }
-    match run(&BenchOptions::default()) {
+    let mut options = BenchOptions::default();
+    if let Ok(list) = std::env::var("DENSA_CORR_BENCH_SHAPES") {
+        match parse_shapes(&list) {
+            Ok(shapes) => options.shapes = shapes,
+            Err(e) => {
+                eprintln!("DENSA_CORR_BENCH_SHAPES: {e}");
+                return;
+            }
+        }
+    }
+    if let Some(r) = std::env::var("DENSA_CORR_BENCH_REPEATS")
+        .ok()
+        .and_then(|v| v.trim().parse().ok())
+    {
+        options.repeats = r;
+    }
+    options.gpu = !env_off("DENSA_CORR_BENCH_GPU");
+    if env_off("DENSA_CORR_BENCH_SWEEP") {
+        options.volume_sweep.clear();
+    }
+    match run(&options) {
         Ok(report) => {
             println!("{}", report.table());
             match serde_json::to_string_pretty(&report) {
@@ -50,11 +80,18 @@ fn cpu_benches(c: &mut Criterion) {
     let fmaps = FeatureMaps::new(&feats, FRAMES, H, W, D).unwrap();
     let mut g = c.benchmark_group("corr_cpu");
     g.sample_size(10).measurement_time(Duration::from_secs(4));
-    for n in [8usize, 32] {
+    for n in [1usize, 8, 32] {
         let e = edges(n);
         let coords = bench_coords(n, H, W);
         let mut pyr = CorrPyramid::zeros(0, H, W, config);
         cpu.build_into(&fmaps, &e, &mut pyr).unwrap();
+        if n != 1 {
+            g.throughput(Throughput::Elements(n as u64));
+            let mut out = vec![0.0; n * H * W * config.channels()];
+            g.bench_function(BenchmarkId::new("alt_lookup", n), |b| {
+                b.iter(|| cpu.lookup_alt_into(&fmaps, &e, &coords, &mut out).unwrap())
+            });
+        }
         if n == 8 {
             let p = (H * W) as u64;
             g.throughput(Throughput::Elements(2 * p * p * D as u64 * n as u64));
@@ -64,10 +101,6 @@ fn cpu_benches(c: &mut Criterion) {
             g.throughput(Throughput::Elements(n as u64));
             g.bench_function(BenchmarkId::new("pyramid", n), |b| {
                 b.iter(|| cpu.pool_into(&mut pyr))
-            });
-            let mut out = vec![0.0; n * H * W * config.channels()];
-            g.bench_function(BenchmarkId::new("alt_lookup", n), |b| {
-                b.iter(|| cpu.lookup_alt_into(&fmaps, &e, &coords, &mut out).unwrap())
             });
         }
         g.throughput(Throughput::Elements(n as u64));
@@ -80,6 +113,10 @@ fn cpu_benches(c: &mut Criterion) {
 }
 
 fn gpu_benches(c: &mut Criterion) {
+    if env_off("DENSA_CORR_BENCH_GPU") {
+        eprintln!("skipping GPU corr benches: DENSA_CORR_BENCH_GPU=0");
+        return;
+    }
     let ctx = match GpuContext::new(&GpuOptions::default()) {
         Ok(ctx) => ctx,
         Err(e) => {
@@ -106,6 +143,9 @@ fn gpu_benches(c: &mut Criterion) {
 
 fn main() {
     print_report();
+    if env_off("DENSA_CORR_BENCH_CRITERION") {
+        return;
+    }
     let mut c = Criterion::default().configure_from_args();
     cpu_benches(&mut c);
     gpu_benches(&mut c);

@@ -46,4 +46,4 @@ if [ -z "${DENSA_DATA:-}" ]; then
     echo "test-env: no ../shared/data beside the checkout; the dataset tests will skip (set DENSA_DATA)"
   fi
 fi
-echo "test-env: VK_DRIVER_FILES=${VK_DRIVER_FILES:-<unset>} ORT_DYLIB_PATH=${ORT_DYLIB_PATH:-<unset>} DENSA_DATA=${DENSA_DATA:-<unset>} DENSA_REQUIRE_GPU=${DENSA_REQUIRE_GPU:-0}"
+echo "test-env: VK_DRIVER_FILES=${VK_DRIVER_FILES:-<unset>} ORT_DYLIB_PATH=${ORT_DYLIB_PATH:-<unset>} DENSA_DATA=${DENSA_DATA:-<unset>} DENSA_REQUIRE_GPU=${DENSA_REQUIRE_GPU:-0} DENSA_REQUIRE_ORT=${DENSA_REQUIRE_ORT:-0}"

@@ -516,6 +516,11 @@ pub struct SlamConfig {
     /// densa's engine settings that DROID-SLAM has no counterpart for (the weight-free
     /// operator, tracking rounds, loss detection).
     pub system: crate::slam::SystemTuning,
+    /// Depth priors (`--mode prior`): scale recovery method, reference period, crop, EWMA.
+    pub prior: crate::prior::PriorConfig,
+    /// The update operator: `classical` (weight-free, default) or `learned` (DROID-SLAM's
+    /// networks from ONNX, with `weights`, `provider`, `threads`).
+    pub update: crate::update::UpdateSettings,
 }
 
 /// `test_tum.py` resizes 640 x 480 to 352 x 256 …
@@ -729,6 +734,9 @@ impl SlamConfig {
         check_non_negative("ba.alpha_depth", a.alpha_depth)?;
         check_positive("ba.min_depth", a.min_depth)?;
         check_positive("ba.min_disp", a.min_disp)?;
+        if let Err((field, expected, got)) = self.prior.check() {
+            return Err(invalid(&format!("prior.{field}"), expected, got));
+        }
         let v = &self.video;
         if !(f.warmup..=MAX_BUFFER).contains(&v.buffer) {
             return Err(invalid(

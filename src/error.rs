@@ -42,4 +42,7 @@ pub enum Error {
     /// Reading or writing a trajectory file.
     #[error(transparent)]
     Trajectory(#[from] crate::trajectory::TrajectoryError),
+    /// Networks (ONNX Runtime, model manifests).
+    #[error(transparent)]
+    Net(#[from] crate::net::NetError),
 }

@@ -89,9 +89,99 @@ struct DemoArgs {
     /// Also write each frame's RGB (and right image) as PNG under OUT/images.
     #[arg(long)]
     save_images: bool,
-    /// Sensor mode the SLAM run uses: mono, stereo or rgbd.
+    /// Sensor mode the SLAM run uses: mono, stereo, rgbd or prior.
     #[arg(long, default_value = "rgbd")]
     mode: String,
+    #[command(flatten)]
+    prior: PriorArgs,
+    #[command(flatten)]
+    update: UpdateArgs,
+}
+
+/// Update-operator options.
+#[derive(Args, Debug)]
+struct UpdateArgs {
+    /// Update operator: classical (weight-free, default) or learned (DROID-SLAM's networks
+    /// from ONNX; needs --weights).
+    #[arg(long)]
+    update: Option<String>,
+    /// Weights folder of the learned operator: manifest.toml + droid_{fnet,cnet,update}.onnx
+    /// (see models/README.md).
+    #[arg(long)]
+    weights: Option<PathBuf>,
+    /// ONNX Runtime execution provider: cpu, cuda, tensorrt, coreml or directml.
+    #[arg(long)]
+    provider: Option<String>,
+}
+
+impl UpdateArgs {
+    /// Overlays the options on `config.update`.
+    fn apply(&self, config: &mut densa::config::SlamConfig) -> Result<()> {
+        if let Some(u) = &self.update {
+            config.update.operator = u.parse().with_context(|| format!("--update {u}"))?;
+        }
+        if let Some(w) = &self.weights {
+            config.update.weights = Some(w.clone());
+        }
+        if let Some(p) = &self.provider {
+            config.update.provider = p.parse().with_context(|| format!("--provider {p}"))?;
+        }
+        if config.update.operator == densa::update::OperatorKind::Learned
+            && config.update.weights.is_none()
+        {
+            bail!("--update learned needs --weights DIR (a folder with manifest.toml)");
+        }
+        Ok(())
+    }
+}
+
+/// Depth-prior options (`--mode prior`).
+#[derive(Args, Debug)]
+struct PriorArgs {
+    /// Depth model for --mode prior: an ONNX file, or `simulated[:seed]` (the dataset's true
+    /// depth degraded like a relative network; needs a dataset with depth). Default in prior
+    /// mode: simulated.
+    #[arg(long)]
+    depth_model: Option<String>,
+    /// Metric model for the periodic reference (ONNX file or `simulated[:seed]`).
+    #[arg(long)]
+    metric_model: Option<String>,
+    /// Scale recovery: review (the review paper's eqs. 1-4) or robust (overrides prior.method).
+    #[arg(long)]
+    prior_method: Option<String>,
+}
+
+impl PriorArgs {
+    /// The models for `mode`, and the method override applied to `config`.
+    fn apply(
+        &self,
+        mode: SlamMode,
+        config: &mut densa::config::SlamConfig,
+    ) -> Result<Option<densa::prior::PriorSpec>> {
+        if mode != SlamMode::Prior {
+            if self.depth_model.is_some() || self.metric_model.is_some() {
+                bail!("--depth-model and --metric-model need --mode prior");
+            }
+            return Ok(None);
+        }
+        if let Some(m) = &self.prior_method {
+            config.prior.method = m.parse().with_context(|| format!("--prior-method {m}"))?;
+        }
+        let depth_model = self
+            .depth_model
+            .as_deref()
+            .unwrap_or("simulated")
+            .parse()
+            .context("--depth-model")?;
+        let metric_model = match &self.metric_model {
+            Some(m) => Some(m.parse().context("--metric-model")?),
+            None => None,
+        };
+        Ok(Some(densa::prior::PriorSpec {
+            depth_model,
+            metric_model,
+        }))
+    }
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -129,6 +219,10 @@ struct RunArgs {
     /// Output folder: trajectory.tum, keyframes.tum, points.ply, summary.json.
     #[arg(long, default_value = "out/run")]
     out: PathBuf,
+    #[command(flatten)]
+    prior: PriorArgs,
+    #[command(flatten)]
+    update: UpdateArgs,
 }
 
 #[derive(Args, Debug)]
@@ -299,8 +393,10 @@ fn demo(a: &DemoArgs, backend: &str, quiet: bool) -> Result<()> {
     );
     let mut slam_config = densa::config::SlamConfig::default();
     slam_config.input.resize = densa::config::InputResize::None;
+    let prior = a.prior.apply(mode, &mut slam_config)?;
+    a.update.apply(&mut slam_config)?;
     let dataset = SimDataset::new(scene, mode == SlamMode::Stereo);
-    run_and_report(&dataset, mode, slam_config, &a.out, backend, quiet)
+    run_and_report(&dataset, mode, slam_config, prior, &a.out, backend, quiet)
 }
 
 fn run(a: &RunArgs, backend: &str, quiet: bool) -> Result<()> {
@@ -329,6 +425,8 @@ fn run(a: &RunArgs, backend: &str, quiet: bool) -> Result<()> {
     if a.max_frames.is_some() {
         config.input.max_frames = a.max_frames;
     }
+    let prior = a.prior.apply(mode, &mut config)?;
+    a.update.apply(&mut config)?;
     config.validate()?;
     // The resize rule needs the source size: open once as is, then with the load options.
     let probe = densa::io::open_dataset(&a.dir, format, &densa::io::LoadOptions::default())
@@ -338,13 +436,22 @@ fn run(a: &RunArgs, backend: &str, quiet: bool) -> Result<()> {
     let load = config.input.load_options(w, h);
     let dataset = densa::io::open_dataset(&a.dir, format, &load)
         .with_context(|| format!("opening {}", a.dir.display()))?;
-    run_and_report(dataset.as_ref(), mode, config, &a.out, backend, quiet)
+    run_and_report(
+        dataset.as_ref(),
+        mode,
+        config,
+        prior,
+        &a.out,
+        backend,
+        quiet,
+    )
 }
 
 fn run_and_report(
     dataset: &dyn densa::io::Dataset,
     mode: SlamMode,
     config: densa::config::SlamConfig,
+    prior: Option<densa::prior::PriorSpec>,
     out: &std::path::Path,
     backend: &str,
     quiet: bool,
@@ -364,6 +471,7 @@ fn run_and_report(
         out: out.to_path_buf(),
         backend: backend.to_string(),
         adapter: None,
+        prior,
     };
     let (summary, _) = run_dataset(dataset, &options, |_| bar.inc(1))?;
     bar.finish_and_clear();
@@ -435,7 +543,20 @@ fn bench(a: &BenchArgs, backend: BackendRequest) -> Result<()> {
             }
             Ok(())
         }
-        "net" => bail!("`densa bench net` is not built yet (issue 6)"),
+        "net" => {
+            let defaults = densa::net::bench::NetBenchOptions::default();
+            let options = densa::net::bench::NetBenchOptions {
+                repeats: a.repeats.unwrap_or(defaults.repeats),
+                ..defaults
+            };
+            let report = densa::net::bench::run(&options)?;
+            if a.json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                print!("{}", report.table());
+            }
+            Ok(())
+        }
         other => bail!("unknown benchmark `{other}`: expected corr, ba or net"),
     }
 }

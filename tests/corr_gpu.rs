@@ -9,7 +9,7 @@
 use densa::corr::reference::{self, BackendErrors};
 use densa::corr::{
     CorrBackend, CorrConfig, CorrError, CpuCorr, Edge, FeatureMaps, GpuCorr, GpuCorrOptions,
-    VolumeStorage,
+    VolumeKernelKind, VolumeStorage,
 };
 use densa::gpu::test_support::context_or_skip;
 
@@ -180,28 +180,41 @@ fn workgroup_shapes_agree() {
     let feats = reference::random_features(11, 3, h, w, d);
     let fmaps = FeatureMaps::new(&feats, 3, h, w, d).unwrap();
     let config = CorrConfig::default();
-    let base = GpuCorr::new(&ctx, config, GpuCorrOptions::default()).unwrap();
-    let want = base
-        .to_host(&base.build(&fmaps, &edges()).unwrap())
-        .unwrap();
-    for wg in [[4, 4], [16, 8], [3, 5], [1, 1]] {
-        let gpu = GpuCorr::new(
-            &ctx,
-            config,
-            GpuCorrOptions {
-                volume_workgroup: wg,
+    let shapes = [
+        (VolumeKernelKind::Block4x4, [4, 4]),
+        (VolumeKernelKind::Block4x4, [16, 8]),
+        (VolumeKernelKind::Block4x4, [3, 5]),
+        (VolumeKernelKind::Block4x4, [1, 1]),
+        (VolumeKernelKind::Rows8x4, [64, 1]),
+        (VolumeKernelKind::Rows8x4, [32, 1]),
+        (VolumeKernelKind::Rows8x4, [8, 8]),
+        (VolumeKernelKind::Rows8x4, [3, 5]),
+    ];
+    for (kind, wg) in shapes {
+        for storage in [VolumeStorage::F32, VolumeStorage::F16] {
+            let options = |volume_kernel, volume_workgroup| GpuCorrOptions {
+                storage,
+                volume_kernel,
+                volume_workgroup,
                 ..Default::default()
-            },
-        )
-        .unwrap();
-        let got = gpu.to_host(&gpu.build(&fmaps, &edges()).unwrap()).unwrap();
-        assert_eq!(got, want, "workgroup {wg:?}");
+            };
+            let base = GpuCorr::new(&ctx, config, options(VolumeKernelKind::Block4x4, None))
+                .unwrap();
+            let want = base
+                .to_host(&base.build(&fmaps, &edges()).unwrap())
+                .unwrap();
+            let gpu = GpuCorr::new(&ctx, config, options(kind, Some(wg))).unwrap();
+            assert_eq!(gpu.volume_kernel(), (kind, wg));
+            let got = gpu.to_host(&gpu.build(&fmaps, &edges()).unwrap()).unwrap();
+            // Same sums in the same order: identical bits.
+            assert_eq!(got, want, "{kind:?} workgroup {wg:?} {storage:?}");
+        }
     }
     let err = GpuCorr::new(
         &ctx,
         config,
         GpuCorrOptions {
-            volume_workgroup: [0, 8],
+            volume_workgroup: Some([0, 8]),
             ..Default::default()
         },
     )

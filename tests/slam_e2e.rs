@@ -30,6 +30,7 @@ fn sim_run(mode: SlamMode, frames: usize) -> (densa::slam::output::RunSummary, t
         out: dir.path().to_path_buf(),
         backend: "cpu".into(),
         adapter: None,
+        prior: None,
     };
     let (summary, _) = run_dataset(&dataset, &options, |_| {}).unwrap();
     (summary, dir)
@@ -97,8 +98,90 @@ fn runs_are_deterministic() {
     assert_eq!(ta, tb);
 }
 
+fn sim_run_prior(
+    method: densa::prior::ScaleMethod,
+    frames: usize,
+) -> (densa::slam::output::RunSummary, tempfile::TempDir) {
+    let scene = SimScene::new(&SimConfig {
+        width: 160,
+        height: 120,
+        frames,
+        supersample: false,
+        ..SimConfig::default()
+    })
+    .unwrap();
+    let dataset = SimDataset::new(scene, false);
+    let mut config = SlamConfig::default();
+    config.input.resize = InputResize::None;
+    config.prior.method = method;
+    let dir = tempfile::tempdir().unwrap();
+    let options = RunOptions {
+        mode: SlamMode::Prior,
+        config,
+        out: dir.path().to_path_buf(),
+        backend: "cpu".into(),
+        adapter: None,
+        prior: Some(densa::prior::PriorSpec {
+            depth_model: densa::prior::ModelSpec::Simulated { seed: 1 },
+            metric_model: None,
+        }),
+    };
+    let (summary, _) = run_dataset(&dataset, &options, |_| {}).unwrap();
+    (summary, dir)
+}
+
+/// Prior mode with the simulated relative model (scale/shift/distortion/noise/holes) and
+/// the simulated metric reference: the robust fit reaches an SE3 ATE within 2x of the
+/// RGB-D run on the same frames; the review method is measured and reported beside it.
 #[test]
-fn prior_mode_says_it_is_not_available() {
+fn sim_prior_mode_within_twice_rgbd() {
+    let frames = 40;
+    let (rgbd, _) = sim_run(SlamMode::Rgbd, frames);
+    let (robust, dir) = sim_run_prior(densa::prior::ScaleMethod::Robust, frames);
+    let (review, _) = sim_run_prior(densa::prior::ScaleMethod::Review, frames);
+    println!("{}", robust.to_table());
+    check_outputs(dir.path(), frames);
+    let ate = |s: &densa::slam::output::RunSummary| s.accuracy.as_ref().unwrap().ate_rmse_m;
+    println!(
+        "sim {frames} frames SE3 ATE: rgbd {:.4} m | prior robust {:.4} m | prior review {:.4} m",
+        ate(&rgbd),
+        ate(&robust),
+        ate(&review)
+    );
+    assert_eq!(
+        robust.accuracy.as_ref().unwrap().alignment,
+        densa::eval::Alignment::Se3
+    );
+    assert!(
+        ate(&robust) <= 2.0 * ate(&rgbd),
+        "prior robust ATE {} vs rgbd {}",
+        ate(&robust),
+        ate(&rgbd)
+    );
+    // summary.json names the method, the models and one fit per keyframe.
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("summary.json")).unwrap())
+            .unwrap();
+    assert_eq!(json["mode"], "prior");
+    assert_eq!(json["prior"]["method"], "robust");
+    assert_eq!(json["prior"]["depth_model"], "simulated-relative:1");
+    assert!(
+        json["prior"]["metric_model"]
+            .as_str()
+            .unwrap()
+            .starts_with("simulated-metric")
+    );
+    let fits = json["prior"]["fits"].as_array().unwrap();
+    assert_eq!(fits.len(), robust.keyframes);
+    assert!(
+        fits.iter().any(|f| f["reference"] == "ba"),
+        "BA feedback used"
+    );
+    assert!(fits.iter().all(|f| f["status"] == "fitted"));
+}
+
+#[test]
+fn prior_mode_needs_a_depth_model() {
     let scene = SimScene::new(&SimConfig {
         width: 64,
         height: 48,
@@ -115,8 +198,21 @@ fn prior_mode_says_it_is_not_available() {
         None,
     )
     .err()
-    .expect("prior mode is not available yet");
-    assert!(err.to_string().contains("not available"), "{err}");
+    .expect("prior mode needs a prior");
+    assert!(err.to_string().contains("with_prior"), "{err}");
+    let dir = tempfile::tempdir().unwrap();
+    let options = RunOptions {
+        mode: SlamMode::Prior,
+        config: SlamConfig::default(),
+        out: dir.path().to_path_buf(),
+        backend: "cpu".into(),
+        adapter: None,
+        prior: None,
+    };
+    let err = run_dataset(&ds, &options, |_| {})
+        .err()
+        .expect("no depth model");
+    assert!(err.to_string().contains("--depth-model"), "{err}");
 }
 
 #[test]
@@ -158,6 +254,7 @@ fn tum_rgbd_short_window() {
         out: out.path().to_path_buf(),
         backend: "cpu".into(),
         adapter: None,
+        prior: None,
     };
     let (s, _) = run_dataset(ds.as_ref(), &options, |_| {}).unwrap();
     println!("{}", s.to_table());
@@ -199,6 +296,7 @@ fn keyframe_memory_is_bounded_on_a_longer_sequence() {
             out: dir.path().to_path_buf(),
             backend: "cpu".into(),
             adapter: None,
+            prior: None,
         };
         run_dataset(&ds, &options, |_| {}).unwrap().0
     };
@@ -301,6 +399,7 @@ fn a_failure_midway_leaves_a_partial_trajectory() {
         out: dir.path().to_path_buf(),
         backend: "cpu".into(),
         adapter: None,
+        prior: None,
     };
     let (summary, _) = run_dataset(&ds, &options, |_| {}).unwrap();
     assert!(summary.partial);

@@ -13,7 +13,7 @@
 
 use super::{
     CorrBackend, CorrConfig, CorrError, CorrPyramid, CpuCorr, Edge, FeatureMaps, GpuCorr,
-    GpuCorrOptions, VolumeStorage, reference,
+    GpuCorrOptions, VolumeKernelKind, VolumeStorage, reference,
 };
 use crate::gpu::{GpuContext, GpuOptions};
 use faer::linalg::matmul::matmul;
@@ -31,6 +31,26 @@ pub const DEFAULT_EDGES: [usize; 3] = [1, 8, 32];
 pub const DEFAULT_SIZES: [(usize, usize); 2] = [(48, 64), (30, 40)];
 /// Default feature dimension (DROID-SLAM's fnet).
 pub const DEFAULT_DIM: usize = 128;
+/// The shape of the volume-kernel sweep (small, so slow kernels stay affordable on lavapipe).
+pub const DEFAULT_SWEEP_SHAPE: BenchShape = BenchShape {
+    edges: 1,
+    h: 30,
+    w: 40,
+    d: DEFAULT_DIM,
+};
+/// Volume kernels and workgroups the sweep compares by default.
+pub const DEFAULT_SWEEP: [(VolumeKernelKind, [u32; 2]); 8] = [
+    (VolumeKernelKind::Block4x4, [8, 8]),
+    (VolumeKernelKind::Block4x4, [64, 1]),
+    (VolumeKernelKind::Rows8x4, [8, 1]),
+    (VolumeKernelKind::Rows8x4, [16, 1]),
+    (VolumeKernelKind::Rows8x4, [32, 1]),
+    (VolumeKernelKind::Rows8x4, [64, 1]),
+    (VolumeKernelKind::Rows8x4, [128, 1]),
+    (VolumeKernelKind::Rows8x4, [8, 8]),
+];
+/// Clock ticks per second of `/proc/self/stat` (Linux `USER_HZ`).
+const USER_HZ: f64 = 100.0;
 /// Frames the benchmark edges are drawn from.
 const BENCH_FRAMES: usize = 4;
 /// Seed of the synthetic features.
@@ -66,6 +86,11 @@ pub struct BenchOptions {
     pub gpu_options: GpuCorrOptions,
     /// Levels and radius.
     pub config: CorrConfig,
+    /// Volume kernels and workgroups to compare on the GPU (default [`DEFAULT_SWEEP`]; empty:
+    /// no sweep).
+    pub volume_sweep: Vec<(VolumeKernelKind, [u32; 2])>,
+    /// The shape of the sweep (default [`DEFAULT_SWEEP_SHAPE`]).
+    pub sweep_shape: BenchShape,
 }
 
 impl Default for BenchOptions {
@@ -87,6 +112,8 @@ impl Default for BenchOptions {
             gpu: true,
             gpu_options: GpuCorrOptions::default(),
             config: CorrConfig::default(),
+            volume_sweep: DEFAULT_SWEEP.to_vec(),
+            sweep_shape: DEFAULT_SWEEP_SHAPE,
         }
     }
 }
@@ -116,6 +143,11 @@ pub struct ShapeReport {
     pub cpu_lookup_ms: f64,
     /// CPU on-the-fly lookup, ms.
     pub cpu_alt_lookup_ms: f64,
+    /// Process CPU time (all threads) per CPU lookup, ms: the mean over the timed runs (None
+    /// where `/proc/self/stat` is not available; 10 ms tick resolution over all the runs).
+    pub cpu_lookup_cpu_ms: Option<f64>,
+    /// Process CPU time per CPU on-the-fly lookup, ms (as above).
+    pub cpu_alt_lookup_cpu_ms: Option<f64>,
     /// GPU volume throughput, GFLOP/s.
     pub gpu_gflops: Option<f64>,
     /// GPU volume, ms.
@@ -132,6 +164,19 @@ pub struct ShapeReport {
     pub f16_lookup_max_abs_err: Option<f64>,
     /// Largest `|CPU f32 lookup|` (scale of the error above).
     pub lookup_max_abs: f64,
+}
+
+/// One volume kernel / workgroup of the sweep.
+#[derive(Clone, Debug, Serialize)]
+pub struct SweepReport {
+    /// The kernel.
+    pub kernel: VolumeKernelKind,
+    /// Its workgroup `[WG_X, WG_Y]`.
+    pub workgroup: [u32; 2],
+    /// Volume time (minimum over the runs), ms.
+    pub volume_ms: f64,
+    /// Volume throughput, GFLOP/s.
+    pub gflops: f64,
 }
 
 /// The whole benchmark.
@@ -153,8 +198,47 @@ pub struct CorrBenchReport {
     pub faer_gemm_gflops: f64,
     /// Best GPU volume GFLOP/s over the shapes.
     pub gpu_gflops: Option<f64>,
+    /// The volume kernel and workgroup of the per-shape GPU figures (the adapter's default
+    /// unless the options name one).
+    pub gpu_volume_kernel: Option<(VolumeKernelKind, [u32; 2])>,
+    /// The shape of [`Self::volume_sweep`].
+    pub sweep_shape: BenchShape,
+    /// GPU volume throughput per kernel and workgroup (empty without an adapter).
+    pub volume_sweep: Vec<SweepReport>,
     /// Per shape.
     pub shapes: Vec<ShapeReport>,
+}
+
+/// Process CPU time (user + system, all threads) in seconds, from `/proc/self/stat`.
+pub fn process_cpu_secs() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // Fields after the `(comm)` field; utime and stime are fields 14 and 15 of the line.
+    let rest = stat.get(stat.rfind(')')? + 2..)?;
+    let fields: Vec<&str> = rest.split_whitespace().collect();
+    let utime: f64 = fields.get(11)?.parse().ok()?;
+    let stime: f64 = fields.get(12)?.parse().ok()?;
+    Some((utime + stime) / USER_HZ)
+}
+
+/// Like [`min_secs`], also returning the mean process CPU time per timed run.
+fn min_secs_cpu<T>(
+    repeats: usize,
+    mut f: impl FnMut() -> Result<T, CorrError>,
+) -> Result<(f64, Option<f64>), CorrError> {
+    f()?;
+    let runs = repeats.max(1);
+    let mut best = f64::INFINITY;
+    let cpu0 = process_cpu_secs();
+    for _ in 0..runs {
+        let t0 = Instant::now();
+        f()?;
+        best = best.min(t0.elapsed().as_secs_f64());
+    }
+    let cpu = match (cpu0, process_cpu_secs()) {
+        (Some(a), Some(b)) => Some((b - a) / runs as f64),
+        _ => None,
+    };
+    Ok((best, cpu))
 }
 
 fn min_secs<T>(
@@ -211,6 +295,43 @@ fn gflops(shape: &BenchShape, secs: f64) -> f64 {
     2.0 * p * p * shape.d as f64 * shape.edges as f64 / secs / FLOPS_PER_GFLOP
 }
 
+/// Parses a shape list `EDGESxHxW[xD],...` (D defaults to [`DEFAULT_DIM`]), e.g.
+/// `32x48x64,1x30x40`.
+pub fn parse_shapes(list: &str) -> Result<Vec<BenchShape>, CorrError> {
+    list.split(',')
+        .map(str::trim)
+        .filter(|t| !t.is_empty())
+        .map(|t| {
+            let bad = || CorrError::Config {
+                field: "bench shape",
+                value: t.to_string(),
+                expected: "EDGESxHxW or EDGESxHxWxD with positive integers (D a multiple of 4)"
+                    .to_string(),
+            };
+            let v: Vec<usize> = t
+                .split('x')
+                .map(|n| n.trim().parse::<usize>().map_err(|_| bad()))
+                .collect::<Result<_, _>>()?;
+            let shape = match v[..] {
+                [edges, h, w] => BenchShape {
+                    edges,
+                    h,
+                    w,
+                    d: DEFAULT_DIM,
+                },
+                [edges, h, w, d] => BenchShape { edges, h, w, d },
+                _ => return Err(bad()),
+            };
+            let ok = shape.edges > 0
+                && shape.h > 0
+                && shape.w > 0
+                && shape.d > 0
+                && shape.d.is_multiple_of(super::FEATURE_DIM_MULTIPLE);
+            if ok { Ok(shape) } else { Err(bad()) }
+        })
+        .collect()
+}
+
 /// Runs the benchmark.
 pub fn run(options: &BenchOptions) -> Result<CorrBenchReport, CorrError> {
     let cpu = CpuCorr::new(options.config)?;
@@ -262,9 +383,10 @@ pub fn run(options: &BenchOptions) -> Result<CorrBenchReport, CorrError> {
             Ok(())
         })?;
         let mut out = vec![0.0f32; shape.edges * p * options.config.channels()];
-        let cpu_lookup = min_secs(options.repeats, || cpu.lookup_into(&pyr, &coords, &mut out))?;
+        let (cpu_lookup, cpu_lookup_cpu) =
+            min_secs_cpu(options.repeats, || cpu.lookup_into(&pyr, &coords, &mut out))?;
         let mut alt_out = vec![0.0f32; out.len()];
-        let cpu_alt = min_secs(options.repeats, || {
+        let (cpu_alt, cpu_alt_cpu) = min_secs_cpu(options.repeats, || {
             cpu.lookup_alt_into(&fmaps, &edges, &coords, &mut alt_out)
         })?;
         drop(pyr);
@@ -299,6 +421,8 @@ pub fn run(options: &BenchOptions) -> Result<CorrBenchReport, CorrError> {
             cpu_pyramid_ms: cpu_pool * MS_PER_SEC,
             cpu_lookup_ms: cpu_lookup * MS_PER_SEC,
             cpu_alt_lookup_ms: cpu_alt * MS_PER_SEC,
+            cpu_lookup_cpu_ms: cpu_lookup_cpu.map(|s| s * MS_PER_SEC),
+            cpu_alt_lookup_cpu_ms: cpu_alt_cpu.map(|s| s * MS_PER_SEC),
             gpu_gflops: None,
             gpu_volume_ms: None,
             gpu_pyramid_ms: None,
@@ -353,6 +477,41 @@ pub fn run(options: &BenchOptions) -> Result<CorrBenchReport, CorrError> {
         tracing::info!(?report, "corr bench shape done");
         shapes.push(report);
     }
+    let mut volume_sweep = Vec::new();
+    if let Some(c) = &ctx {
+        let shape = &options.sweep_shape;
+        let (h, w, d) = (shape.h, shape.w, shape.d);
+        let feats = reference::random_features(BENCH_SEED, BENCH_FRAMES, h, w, d);
+        let fmaps = FeatureMaps::new(&feats, BENCH_FRAMES, h, w, d)?;
+        let edges: Vec<Edge> = (0..shape.edges)
+            .map(|n| Edge::new(n % BENCH_FRAMES, (n + 1) % BENCH_FRAMES))
+            .collect();
+        for &(kernel, workgroup) in &options.volume_sweep {
+            let g = GpuCorr::new(
+                c,
+                options.config,
+                GpuCorrOptions {
+                    volume_kernel: kernel,
+                    volume_workgroup: Some(workgroup),
+                    ..options.gpu_options.clone()
+                },
+            )?;
+            let mut vol = f64::INFINITY;
+            for _ in 0..=options.repeats.max(1) {
+                let (pyr, t) = g.build_profiled(&fmaps, &edges)?;
+                drop(pyr);
+                vol = vol.min(t.volume_secs);
+            }
+            let report = SweepReport {
+                kernel,
+                workgroup,
+                volume_ms: vol * MS_PER_SEC,
+                gflops: gflops(shape, vol),
+            };
+            tracing::info!(?report, "corr bench sweep done");
+            volume_sweep.push(report);
+        }
+    }
     let best = |f: fn(&ShapeReport) -> Option<f64>| {
         shapes
             .iter()
@@ -368,6 +527,9 @@ pub fn run(options: &BenchOptions) -> Result<CorrBenchReport, CorrError> {
         cpu_gflops: best(|s| Some(s.cpu_gflops)).unwrap_or(0.0),
         faer_gemm_gflops: best(|s| Some(s.faer_gemm_gflops)).unwrap_or(0.0),
         gpu_gflops: best(|s| s.gpu_gflops),
+        gpu_volume_kernel: gpu.as_ref().map(|g| g.volume_kernel()),
+        sweep_shape: options.sweep_shape,
+        volume_sweep,
         shapes,
     })
 }
@@ -407,6 +569,25 @@ impl CorrBenchReport {
                 o(r.gpu_f16_volume_ms),
                 r.f16_lookup_max_abs_err.map_or("-".to_string(), |v| format!("{v:.2e}")),
             ));
+        }
+        if let Some((k, wg)) = self.gpu_volume_kernel {
+            s.push_str(&format!("gpu volume kernel {k:?} workgroup {wg:?}\n"));
+        }
+        if !self.volume_sweep.is_empty() {
+            let sh = &self.sweep_shape;
+            s.push_str(&format!(
+                "volume kernel sweep at {} x {}x{}, D {}:\n",
+                sh.edges, sh.h, sh.w, sh.d
+            ));
+            for r in &self.volume_sweep {
+                s.push_str(&format!(
+                    "  {:<9} {:>9} {:9.1} ms {:7.2} GFLOP/s\n",
+                    format!("{:?}", r.kernel),
+                    format!("{:?}", r.workgroup),
+                    r.volume_ms,
+                    r.gflops
+                ));
+            }
         }
         s
     }

@@ -18,7 +18,7 @@
 
 use super::{
     CorrBackend, CorrConfig, CorrError, CorrLevel, CorrPyramid, Edge, FAR_COORD_PX, FeatureMaps,
-    MAX_RADIUS, check_coords, level_shape,
+    MAX_LEVELS, MAX_RADIUS, check_coords, level_shape,
 };
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
@@ -30,6 +30,11 @@ const LOOKUP_PIXELS_PER_TASK: usize = 64;
 const POOL_ROWS_PER_TASK: usize = 64;
 /// Source pixels per rayon task in the alternate (on-the-fly) lookup.
 const ALT_PIXELS_PER_TASK: usize = 16;
+/// Pixels ahead of the current one whose level rows the stored lookup prefetches (hides the
+/// memory latency of the scattered volume rows).
+const LOOKUP_PREFETCH_PIXELS: usize = 4;
+/// Largest channel count `MAX_LEVELS · (2·MAX_RADIUS + 1)²` (per-pixel stack buffers).
+const MAX_CHANNELS: usize = MAX_LEVELS * (2 * MAX_RADIUS + 1) * (2 * MAX_RADIUS + 1);
 /// Largest gather grid `(2·MAX_RADIUS + 2)²`, kept on the stack.
 const MAX_GRID: usize = (2 * MAX_RADIUS + 2) * (2 * MAX_RADIUS + 2);
 /// Independent accumulators in [`dot`] (lets the compiler vectorise the sum).
@@ -153,21 +158,42 @@ impl CpuCorr {
         coords: &[f32],
         grad_out: &[f32],
     ) -> Result<Vec<f32>, CorrError> {
+        self.check_pyramid(pyramid)?;
+        check_coords(coords, pyramid.edges, pyramid.h, pyramid.w)?;
         let c = self.config.channels();
-        check_out(grad_out, "grad_out", pyramid.edges * pyramid.pixels(), c)?;
-        let (_, jac) = self.lookup_with_jacobian(pyramid, coords)?;
-        let grad = grad_out
-            .chunks_exact(c)
-            .zip(jac.chunks_exact(2 * c))
-            .flat_map(|(g, j)| {
-                let (mut gx, mut gy) = (0.0f32, 0.0f32);
-                for (gc, jc) in g.iter().zip(j.chunks_exact(2)) {
-                    gx += gc * jc[0];
-                    gy += gc * jc[1];
+        let total = pyramid.edges * pyramid.pixels();
+        check_out(grad_out, "grad_out", total, c)?;
+        // Fused: each pixel's values and Jacobian live only on the stack, and the sum runs over
+        // the channels in order (the same as reducing `lookup_with_jacobian`'s output).
+        let mut grad = vec![0.0f32; 2 * total];
+        grad.par_chunks_mut(2 * LOOKUP_PIXELS_PER_TASK)
+            .enumerate()
+            .for_each(|(t, chunk)| {
+                let mut grid = [0.0f32; MAX_GRID];
+                let mut out_px = [0.0f32; MAX_CHANNELS];
+                let mut jac_px = [0.0f32; 2 * MAX_CHANNELS];
+                for (n, gp) in chunk.chunks_exact_mut(2).enumerate() {
+                    let global = t * LOOKUP_PIXELS_PER_TASK + n;
+                    let (out_px, jac_px) = (&mut out_px[..c], &mut jac_px[..2 * c]);
+                    self.sample_pixel(
+                        pyramid,
+                        coords,
+                        global,
+                        &mut grid,
+                        out_px,
+                        Some(jac_px),
+                        Path::Fast,
+                    );
+                    let (mut gx, mut gy) = (0.0f32, 0.0f32);
+                    let g = &grad_out[global * c..(global + 1) * c];
+                    for (gc, jc) in g.iter().zip(jac_px.chunks_exact(2)) {
+                        gx += gc * jc[0];
+                        gy += gc * jc[1];
+                    }
+                    gp[0] = gx;
+                    gp[1] = gy;
                 }
-                [gx, gy]
-            })
-            .collect();
+            });
         Ok(grad)
     }
 
@@ -178,6 +204,17 @@ impl CpuCorr {
         edges: &[Edge],
         coords: &[f32],
         out: &mut [f32],
+    ) -> Result<(), CorrError> {
+        self.lookup_alt_impl(fmaps, edges, coords, out, Path::Fast)
+    }
+
+    fn lookup_alt_impl(
+        &self,
+        fmaps: &FeatureMaps<'_>,
+        edges: &[Edge],
+        coords: &[f32],
+        out: &mut [f32],
+        path: Path,
     ) -> Result<(), CorrError> {
         fmaps.check_edges(edges)?;
         let (h, w, d) = (fmaps.h(), fmaps.w(), fmaps.d());
@@ -194,6 +231,8 @@ impl CpuCorr {
         }
         let scale = fmaps.scale();
         let config = self.config;
+        let wl = config.window_len();
+        let g = config.window_side() + 1;
         out.par_chunks_mut(c * ALT_PIXELS_PER_TASK)
             .enumerate()
             .for_each(|(task, chunk)| {
@@ -210,24 +249,21 @@ impl CpuCorr {
                     let (x, y) = (coords[2 * global], coords[2 * global + 1]);
                     for (k, fj) in levels.iter().enumerate() {
                         let (h2, w2) = level_shape(h, w, k);
-                        let win =
-                            &mut out_px[k * config.window_len()..(k + 1) * config.window_len()];
-                        sample_level(
-                            &config,
-                            k,
-                            x,
-                            y,
-                            h2,
-                            w2,
-                            &mut grid,
-                            win,
-                            None,
-                            |g, bx, by| {
-                                gather_with(g, bx, by, h2, w2, config.radius, |cell| {
+                        let win = &mut out_px[k * wl..(k + 1) * wl];
+                        let Some(pl) = Placement::new(&config, k, x, y, h2, w2) else {
+                            win.fill(0.0);
+                            continue;
+                        };
+                        let grid = &mut grid[..g * g];
+                        match path {
+                            Path::Fast => correlate_grid(grid, &pl, h2, w2, g, fi, fj, scale),
+                            Path::Gather => {
+                                gather_with(grid, pl.bx, pl.by, h2, w2, config.radius, |cell| {
                                     dot(fi, &fj[cell * d..(cell + 1) * d]) * scale
                                 })
-                            },
-                        );
+                            }
+                        }
+                        interpolate(&config, &pl, grid, 0, g, win, None);
                     }
                 }
             });
@@ -272,36 +308,43 @@ impl CpuCorr {
         out: &mut [f32],
         jac: Option<&mut [f32]>,
     ) {
+        self.sample_stored_impl(pyramid, coords, out, jac, Path::Fast);
+    }
+
+    /// The stored lookup with an explicit choice of path ([`Path::Gather`] is the plain
+    /// gather-then-interpolate path every pixel can take; the tests check that both agree bit
+    /// for bit).
+    fn sample_stored_impl(
+        &self,
+        pyramid: &CorrPyramid,
+        coords: &[f32],
+        out: &mut [f32],
+        jac: Option<&mut [f32]>,
+        path: Path,
+    ) {
         let c = self.config.channels();
-        let wl = self.config.window_len();
-        let hw = pyramid.pixels();
-        let config = self.config;
+        let total = pyramid.edges * pyramid.pixels();
         let task = |(t, chunk): (usize, &mut [f32]), mut jac_chunk: Option<&mut [f32]>| {
             let mut grid = [0.0f32; MAX_GRID];
-            for (n, out_px) in chunk.chunks_exact_mut(c).enumerate() {
-                let global = t * LOOKUP_PIXELS_PER_TASK + n;
-                let (e, p) = (global / hw, global % hw);
-                let (x, y) = (coords[2 * global], coords[2 * global + 1]);
-                for (k, level) in pyramid.levels.iter().enumerate() {
-                    let cells = level.h2 * level.w2;
-                    let row = &level.data[(e * hw + p) * cells..(e * hw + p + 1) * cells];
-                    let win = &mut out_px[k * wl..(k + 1) * wl];
-                    let jac_win = jac_chunk
-                        .as_deref_mut()
-                        .map(|j| &mut j[2 * (n * c + k * wl)..2 * (n * c + (k + 1) * wl)]);
-                    sample_level(
-                        &config,
-                        k,
-                        x,
-                        y,
-                        level.h2,
-                        level.w2,
-                        &mut grid,
-                        win,
-                        jac_win,
-                        |g, bx, by| gather_row(g, bx, by, level.h2, level.w2, config.radius, row),
-                    );
+            let first = t * LOOKUP_PIXELS_PER_TASK;
+            let pixels = chunk.len() / c;
+            if path == Path::Fast {
+                for n in 0..LOOKUP_PREFETCH_PIXELS.min(pixels) {
+                    self.prefetch_pixel(pyramid, coords, first + n);
                 }
+            }
+            for (n, out_px) in chunk.chunks_exact_mut(c).enumerate() {
+                let global = first + n;
+                if path == Path::Fast
+                    && n + LOOKUP_PREFETCH_PIXELS < pixels
+                    && global + LOOKUP_PREFETCH_PIXELS < total
+                {
+                    self.prefetch_pixel(pyramid, coords, global + LOOKUP_PREFETCH_PIXELS);
+                }
+                let jac_px = jac_chunk
+                    .as_deref_mut()
+                    .map(|j| &mut j[2 * n * c..2 * (n + 1) * c]);
+                self.sample_pixel(pyramid, coords, global, &mut grid, out_px, jac_px, path);
             }
         };
         let per_task = c * LOOKUP_PIXELS_PER_TASK;
@@ -315,6 +358,61 @@ impl CpuCorr {
                 .enumerate()
                 .zip(jac.par_chunks_mut(2 * per_task))
                 .for_each(|(tc, j)| task(tc, Some(j))),
+        }
+    }
+
+    /// Prefetches the grid cells of every level of source pixel `global` (`e·H·W + p`).
+    #[inline]
+    fn prefetch_pixel(&self, pyramid: &CorrPyramid, coords: &[f32], global: usize) {
+        let (x, y) = (coords[2 * global], coords[2 * global + 1]);
+        let g = self.config.window_side() + 1;
+        for (k, level) in pyramid.levels.iter().enumerate() {
+            if let Some(pl) = Placement::new(&self.config, k, x, y, level.h2, level.w2) {
+                let cells = level.h2 * level.w2;
+                let row = &level.data[global * cells..(global + 1) * cells];
+                pl.prefetch(row, level.h2, level.w2, g);
+            }
+        }
+    }
+
+    /// Every level's window of source pixel `global` into `out_px` `[C]` (and `jac_px`
+    /// `[C, 2]`).
+    #[allow(clippy::too_many_arguments)]
+    #[inline]
+    fn sample_pixel(
+        &self,
+        pyramid: &CorrPyramid,
+        coords: &[f32],
+        global: usize,
+        grid: &mut [f32; MAX_GRID],
+        out_px: &mut [f32],
+        mut jac_px: Option<&mut [f32]>,
+        path: Path,
+    ) {
+        let config = &self.config;
+        let wl = config.window_len();
+        let g = config.window_side() + 1;
+        let (x, y) = (coords[2 * global], coords[2 * global + 1]);
+        for (k, level) in pyramid.levels.iter().enumerate() {
+            let (h2, w2) = (level.h2, level.w2);
+            let cells = h2 * w2;
+            let row = &level.data[global * cells..(global + 1) * cells];
+            let win = &mut out_px[k * wl..(k + 1) * wl];
+            let jac_win = jac_px
+                .as_deref_mut()
+                .map(|j| &mut j[2 * k * wl..2 * (k + 1) * wl]);
+            let Some(pl) = Placement::new(config, k, x, y, h2, w2) else {
+                zero_window(win, jac_win);
+                continue;
+            };
+            if path == Path::Fast && pl.interior(g, h2, w2) {
+                let base = pl.by as usize * w2 + pl.bx as usize;
+                interpolate(config, &pl, row, base, w2, win, jac_win);
+            } else {
+                let grid = &mut grid[..g * g];
+                gather_row(grid, pl.bx, pl.by, h2, w2, config.radius, row);
+                interpolate(config, &pl, grid, 0, g, win, jac_win);
+            }
         }
     }
 }
@@ -419,6 +517,85 @@ pub fn pool_fmap(fmap: &[f32], h: usize, w: usize, d: usize, levels: usize) -> V
     out
 }
 
+/// Fills the `g × g` grid with `<fi, fj(cell)> · scale` for the cells inside the `h2 × w2`
+/// map and 0 outside; the cells of one grid row are contiguous in `fj`, so they are correlated
+/// [`DOT_BLOCK`] at a time ([`dot_block`], the same sums as [`dot`]).
+#[allow(clippy::too_many_arguments)]
+#[inline]
+fn correlate_grid(
+    grid: &mut [f32],
+    pl: &Placement,
+    h2: usize,
+    w2: usize,
+    g: usize,
+    fi: &[f32],
+    fj: &[f32],
+    scale: f32,
+) {
+    let d = fi.len();
+    let x_lo = pl.bx.clamp(0, w2 as i64);
+    let x_hi = (pl.bx + g as i64).clamp(0, w2 as i64);
+    for gy in 0..g {
+        let dst = &mut grid[gy * g..(gy + 1) * g];
+        let cy = pl.by + gy as i64;
+        if cy < 0 || cy >= h2 as i64 || x_lo >= x_hi {
+            dst.fill(0.0);
+            continue;
+        }
+        let (start, end) = ((x_lo - pl.bx) as usize, (x_hi - pl.bx) as usize);
+        dst[..start].fill(0.0);
+        dst[end..].fill(0.0);
+        let first = cy as usize * w2 + x_lo as usize;
+        let cells = &fj[first * d..(first + end - start) * d];
+        let dst = &mut dst[start..end];
+        let mut blocks = dst.chunks_exact_mut(DOT_BLOCK);
+        let mut rows = cells.chunks_exact(DOT_BLOCK * d);
+        for (o, b) in (&mut blocks).zip(&mut rows) {
+            let v = dot_block(fi, b);
+            for (oq, vq) in o.iter_mut().zip(v) {
+                *oq = vq * scale;
+            }
+        }
+        for (o, b) in blocks
+            .into_remainder()
+            .iter_mut()
+            .zip(rows.remainder().chunks_exact(d))
+        {
+            *o = dot(fi, b) * scale;
+        }
+    }
+}
+
+/// Cells correlated together in [`dot_block`] (each load of `a` serves this many dots).
+const DOT_BLOCK: usize = 4;
+
+/// `[dot(a, b_q) for q in 0..DOT_BLOCK]` with `b = [b_0, b_1, ...]` contiguous, each summed in
+/// exactly the order of [`dot`] (so the results are bit-identical to it).
+#[inline]
+fn dot_block(a: &[f32], b: &[f32]) -> [f32; DOT_BLOCK] {
+    let d = a.len();
+    let mut acc = [[0.0f32; DOT_LANES]; DOT_BLOCK];
+    let (a8, ar) = a.as_chunks::<DOT_LANES>();
+    let n8 = a8.len() * DOT_LANES;
+    let bq: [&[f32]; DOT_BLOCK] = std::array::from_fn(|q| &b[q * d..(q + 1) * d]);
+    let b8: [&[[f32; DOT_LANES]]; DOT_BLOCK] = std::array::from_fn(|q| bq[q].as_chunks().0);
+    for (i, x) in a8.iter().enumerate() {
+        for q in 0..DOT_BLOCK {
+            let y = &b8[q][i];
+            for l in 0..DOT_LANES {
+                acc[q][l] += x[l] * y[l];
+            }
+        }
+    }
+    std::array::from_fn(|q| {
+        let mut tail = 0.0;
+        for (x, y) in ar.iter().zip(&bq[q][n8..]) {
+            tail += x * y;
+        }
+        acc[q].iter().sum::<f32>() + tail
+    })
+}
+
 /// `Σ a·b` with [`DOT_LANES`] independent accumulators.
 #[inline]
 fn dot(a: &[f32], b: &[f32]) -> f32 {
@@ -492,66 +669,247 @@ fn gather_with(
     }
 }
 
-/// Samples one level's window for one pixel: gathers the grid with `gather(grid, bx, by)`
-/// (`bx, by`: cell of the grid's top-left corner) and writes the `(2r + 1)²` window (and its
-/// coordinate Jacobian) in channel order.
-#[allow(clippy::too_many_arguments)]
+/// Which sampling path to take (the fast one everywhere in production; the gather path is the
+/// plain reference the fast one is tested against, bit for bit).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Path {
+    /// Interior windows read the level row directly (stored) or in blocked dot products
+    /// (alternate), after a software prefetch of the next pixels' rows (stored).
+    Fast,
+    /// Every window is first gathered into a zero-padded grid, one cell at a time.
+    #[cfg_attr(not(test), allow(dead_code))]
+    Gather,
+}
+
+/// Where one level's window sits for one coordinate: the `(2r + 2)²` gather grid starts at
+/// cell `(bx, by)`, and every sample shares the fractional weights `(fx, fy)`.
+#[derive(Clone, Copy, Debug)]
+struct Placement {
+    /// Column of the grid's left edge, cells.
+    bx: i64,
+    /// Row of the grid's top edge, cells.
+    by: i64,
+    /// Fractional x of the coordinate, `[0, 1)`.
+    fx: f32,
+    /// Fractional y of the coordinate, `[0, 1)`.
+    fy: f32,
+    /// `2^-k`, the derivative of the level coordinate with respect to the level-0 one.
+    inv: f32,
+}
+
+impl Placement {
+    /// The placement at level `k`, or None when every sample reads 0 (a far or non-finite
+    /// coordinate, or an empty level).
+    #[inline]
+    fn new(config: &CorrConfig, level: usize, x: f32, y: f32, h2: usize, w2: usize) -> Option<Self> {
+        let far = !(x.abs() < FAR_COORD_PX && y.abs() < FAR_COORD_PX);
+        if far || h2 == 0 || w2 == 0 {
+            return None;
+        }
+        let inv = 1.0 / (1u32 << level) as f32;
+        let (xk, yk) = (x * inv, y * inv);
+        let (x0, y0) = (xk.floor(), yk.floor());
+        let r = config.radius as i64;
+        Some(Self {
+            bx: x0 as i64 - r,
+            by: y0 as i64 - r,
+            fx: xk - x0,
+            fy: yk - y0,
+            inv,
+        })
+    }
+
+    /// True when the whole `g × g` grid lies inside the `h2 × w2` map (no cell reads 0).
+    #[inline]
+    fn interior(&self, g: usize, h2: usize, w2: usize) -> bool {
+        self.bx >= 0
+            && self.by >= 0
+            && self.bx + g as i64 <= w2 as i64
+            && self.by + g as i64 <= h2 as i64
+    }
+
+    /// Prefetches the cells of the grid that lie inside the map (`row`: one pixel's level).
+    #[inline]
+    fn prefetch(&self, row: &[f32], h2: usize, w2: usize, g: usize) {
+        let x_lo = self.bx.clamp(0, w2 as i64) as usize;
+        let x_hi = (self.bx + g as i64).clamp(0, w2 as i64) as usize;
+        let y_lo = self.by.clamp(0, h2 as i64) as usize;
+        let y_hi = (self.by + g as i64).clamp(0, h2 as i64) as usize;
+        if x_lo >= x_hi {
+            return;
+        }
+        for cy in y_lo..y_hi {
+            // A grid row spans at most 2·MAX_RADIUS + 2 = 16 cells = 64 bytes, so its first
+            // and last cells cover every cache line it touches.
+            prefetch_cell(row, cy * w2 + x_lo);
+            prefetch_cell(row, cy * w2 + x_hi - 1);
+        }
+    }
+}
+
+/// Hints the CPU to bring the cache line holding `data[index]` into L1 (no-op off x86-64).
+#[inline(always)]
+fn prefetch_cell(data: &[f32], index: usize) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_MM_HINT_T0, _mm_prefetch};
+        if let Some(cell) = data.get(index) {
+            // SAFETY: `_mm_prefetch` is only a hint: it never faults and does not change
+            // memory; the pointer comes from a live reference, and SSE (the intrinsic's target
+            // feature) is part of the x86-64 baseline.
+            unsafe { _mm_prefetch::<_MM_HINT_T0>(std::ptr::from_ref(cell).cast::<i8>()) };
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (data, index);
+    }
+}
+
+/// Zeroes one level's window (and its Jacobian).
 #[inline]
-fn sample_level(
+fn zero_window(out: &mut [f32], jac: Option<&mut [f32]>) {
+    out.fill(0.0);
+    if let Some(j) = jac {
+        j.fill(0.0);
+    }
+}
+
+/// Writes one level's `(2r + 1)²` window (and its coordinate Jacobian) in channel order from
+/// grid cells `(gx, gy) = src[base + gy·stride + gx]` (the padded gather grid, or the level
+/// row itself for an interior window): every sample is a bilinear mix of four cells with the
+/// shared weights of `pl`.
+#[inline]
+fn interpolate(
     config: &CorrConfig,
-    level: usize,
-    x: f32,
-    y: f32,
-    h2: usize,
-    w2: usize,
-    grid: &mut [f32],
+    pl: &Placement,
+    src: &[f32],
+    base: usize,
+    stride: usize,
     out: &mut [f32],
     jac: Option<&mut [f32]>,
-    gather: impl FnOnce(&mut [f32], i64, i64),
 ) {
-    let r = config.radius;
     let s = config.window_side();
-    let g = s + 1;
-    let far = !(x.abs() < FAR_COORD_PX && y.abs() < FAR_COORD_PX);
-    if far || h2 == 0 || w2 == 0 {
-        out.fill(0.0);
-        if let Some(j) = jac {
-            j.fill(0.0);
-        }
-        return;
-    }
-    let inv = 1.0 / (1u32 << level) as f32;
-    let (xk, yk) = (x * inv, y * inv);
-    let (x0, y0) = (xk.floor(), yk.floor());
-    let (fx, fy) = (xk - x0, yk - y0);
-    let bx = x0 as i64 - r as i64;
-    let by = y0 as i64 - r as i64;
-    let grid = &mut grid[..g * g];
-    gather(grid, bx, by);
+    let (fx, fy, inv) = (pl.fx, pl.fy, pl.inv);
     let (w00, w01) = ((1.0 - fx) * (1.0 - fy), fx * (1.0 - fy));
     let (w10, w11) = ((1.0 - fx) * fy, fx * fy);
+    let src = &src[base..base + s * stride + s + 1];
     match jac {
         None => {
-            for a in 0..s {
-                let o = &mut out[a * s..(a + 1) * s];
-                for (b, ob) in o.iter_mut().enumerate() {
-                    let t = b * g + a;
-                    *ob = w00 * grid[t]
-                        + w01 * grid[t + 1]
-                        + w10 * grid[t + g]
-                        + w11 * grid[t + g + 1];
+            for b in 0..s {
+                let top = &src[b * stride..b * stride + s + 1];
+                let bottom = &src[(b + 1) * stride..(b + 1) * stride + s + 1];
+                for a in 0..s {
+                    out[a * s + b] = w00 * top[a] + w01 * top[a + 1] + w10 * bottom[a] + w11 * bottom[a + 1];
                 }
             }
         }
         Some(jac) => {
-            for a in 0..s {
-                for b in 0..s {
-                    let t = b * g + a;
-                    let (g00, g01, g10, g11) = (grid[t], grid[t + 1], grid[t + g], grid[t + g + 1]);
-                    out[a * s + b] = w00 * g00 + w01 * g01 + w10 * g10 + w11 * g11;
-                    jac[2 * (a * s + b)] = inv * ((1.0 - fy) * (g01 - g00) + fy * (g11 - g10));
-                    jac[2 * (a * s + b) + 1] = inv * ((1.0 - fx) * (g10 - g00) + fx * (g11 - g01));
+            for b in 0..s {
+                let top = &src[b * stride..b * stride + s + 1];
+                let bottom = &src[(b + 1) * stride..(b + 1) * stride + s + 1];
+                for a in 0..s {
+                    let (g00, g01, g10, g11) = (top[a], top[a + 1], bottom[a], bottom[a + 1]);
+                    let o = a * s + b;
+                    out[o] = w00 * g00 + w01 * g01 + w10 * g10 + w11 * g11;
+                    jac[2 * o] = inv * ((1.0 - fy) * (g01 - g00) + fy * (g11 - g10));
+                    jac[2 * o + 1] = inv * ((1.0 - fx) * (g10 - g00) + fx * (g11 - g01));
                 }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::corr::reference;
+
+    /// Shapes with interior and border windows at every level (and one where level 3 is empty).
+    const SHAPES: [(usize, usize, usize); 3] = [(24, 32, 8), (13, 11, 12), (7, 9, 4)];
+
+    fn edges() -> Vec<Edge> {
+        vec![Edge::new(0, 1), Edge::new(2, 0), Edge::new(1, 1)]
+    }
+
+    /// Each pixel plus a flow of up to ±`flow` pixels, with some far and non-finite values.
+    fn coords(seed: u64, edges: usize, h: usize, w: usize) -> Vec<f32> {
+        let mut c = reference::stress_coords(seed, edges, h, w);
+        let smooth = crate::corr::bench::bench_coords(edges, h, w);
+        // Half the pixels get a smooth flow (mostly interior windows), half the stress set.
+        for (n, v) in c.chunks_exact_mut(2).enumerate() {
+            if n % 2 == 0 {
+                v.copy_from_slice(&smooth[2 * n..2 * n + 2]);
+            }
+        }
+        c
+    }
+
+    fn bits(v: &[f32]) -> Vec<u32> {
+        v.iter().map(|x| x.to_bits()).collect()
+    }
+
+    #[test]
+    fn fast_paths_equal_the_gather_paths_bit_for_bit() {
+        for (n, &(h, w, d)) in SHAPES.iter().enumerate() {
+            for config in [
+                CorrConfig::default(),
+                CorrConfig {
+                    levels: 2,
+                    radius: 1,
+                },
+            ] {
+                let feats = reference::random_features(n as u64, 3, h, w, d);
+                let fmaps = FeatureMaps::new(&feats, 3, h, w, d).unwrap();
+                let cpu = CpuCorr::new(config).unwrap();
+                let pyr = cpu.build(&fmaps, &edges()).unwrap();
+                let xy = coords(7 + n as u64, 3, h, w);
+                let len = 3 * h * w * config.channels();
+                let (mut fast, mut slow) = (vec![0.0; len], vec![0.0; len]);
+                let (mut jf, mut js) = (vec![0.0; 2 * len], vec![0.0; 2 * len]);
+                cpu.sample_stored_impl(&pyr, &xy, &mut fast, Some(&mut jf), Path::Fast);
+                cpu.sample_stored_impl(&pyr, &xy, &mut slow, Some(&mut js), Path::Gather);
+                assert!(fast.iter().any(|&v| v != 0.0), "{h}x{w}: all zero");
+                assert_eq!(bits(&fast), bits(&slow), "{h}x{w} {config:?}: values");
+                assert_eq!(bits(&jf), bits(&js), "{h}x{w} {config:?}: jacobian");
+                let mut plain = vec![0.0; len];
+                cpu.sample_stored_impl(&pyr, &xy, &mut plain, None, Path::Fast);
+                assert_eq!(bits(&plain), bits(&slow), "{h}x{w} {config:?}: no-jac path");
+                // The fused VJP equals the reduction of the full Jacobian.
+                let grad_out = reference::random_features(99, 1, 3 * h * w, config.channels(), 1);
+                let vjp = cpu.lookup_vjp_coords(&pyr, &xy, &grad_out).unwrap();
+                let reduced: Vec<f32> = grad_out
+                    .chunks_exact(config.channels())
+                    .zip(js.chunks_exact(2 * config.channels()))
+                    .flat_map(|(g, j)| {
+                        let (mut gx, mut gy) = (0.0f32, 0.0f32);
+                        for (gc, jc) in g.iter().zip(j.chunks_exact(2)) {
+                            gx += gc * jc[0];
+                            gy += gc * jc[1];
+                        }
+                        [gx, gy]
+                    })
+                    .collect();
+                assert_eq!(bits(&vjp), bits(&reduced), "{h}x{w} {config:?}: vjp");
+                // Alternate path.
+                let (mut af, mut asl) = (vec![0.0; len], vec![0.0; len]);
+                cpu.lookup_alt_impl(&fmaps, &edges(), &xy, &mut af, Path::Fast)
+                    .unwrap();
+                cpu.lookup_alt_impl(&fmaps, &edges(), &xy, &mut asl, Path::Gather)
+                    .unwrap();
+                assert_eq!(bits(&af), bits(&asl), "{h}x{w} {config:?}: alt");
+            }
+        }
+    }
+
+    #[test]
+    fn dot_block_equals_dot_bit_for_bit() {
+        for d in [4usize, 8, 12, 128, 132] {
+            let a = reference::random_features(1, 1, 1, 1, d);
+            let b = reference::random_features(2, 1, 1, DOT_BLOCK, d);
+            let v = dot_block(&a, &b);
+            for (q, vq) in v.iter().enumerate() {
+                assert_eq!(vq.to_bits(), dot(&a, &b[q * d..(q + 1) * d]).to_bits(), "d {d}");
             }
         }
     }

@@ -45,9 +45,15 @@ use std::time::Instant;
 /// Outputs per volume invocation along each axis. Keep in sync with `BLOCK` in
 /// `shaders/corr_volume.wgsl`.
 pub const VOLUME_BLOCK: u32 = 4;
-/// Default volume workgroup `[WG_X, WG_Y]` (tile 32×32 outputs). Not tuned yet: compare
-/// shapes with `densa bench corr` on the target adapter.
+/// Rows per invocation of `corr_volume_rows`. Keep in sync with `ROWS_BLOCK` in
+/// `shaders/corr_volume.wgsl`.
+pub const ROWS_BLOCK: u32 = 8;
+/// Default workgroup `[WG_X, WG_Y]` of [`VolumeKernelKind::Block4x4`] (tile 32×32 outputs),
+/// for GPUs; not tuned on one (no discrete GPU was available).
 pub const DEFAULT_VOLUME_WORKGROUP: [u32; 2] = [8, 8];
+/// Default workgroup of [`VolumeKernelKind::Rows8x4`] on CPU adapters, the fastest shape
+/// measured on lavapipe (`densa bench corr`, `volume_sweep`).
+pub const DEFAULT_CPU_VOLUME_WORKGROUP: [u32; 2] = [64, 1];
 /// Keep in sync with `CORR_POOL_WG_SIZE` in `shaders/corr_pool.wgsl`.
 const POOL_WG_SIZE: u32 = 64;
 /// Keep in sync with `CORR_SAMPLE_WG_SIZE` in `shaders/corr_sample.wgsl`.
@@ -67,26 +73,65 @@ pub enum VolumeStorage {
     F16,
 }
 
+/// The volume GEMM kernel (`shaders/corr_volume.wgsl`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+pub enum VolumeKernelKind {
+    /// The adapter's default: [`Self::Rows8x4`] with [`DEFAULT_CPU_VOLUME_WORKGROUP`] on CPU
+    /// adapters (lavapipe / llvmpipe, where it was measured fastest), [`Self::Block4x4`] with
+    /// [`DEFAULT_VOLUME_WORKGROUP`] elsewhere.
+    #[default]
+    Auto,
+    /// `corr_volume`: 4×4 outputs per invocation, workgroup `[WG_X, WG_Y]` any shape.
+    Block4x4,
+    /// `corr_volume_rows`: 8 rows × 4 columns per invocation, the rows uniform over the
+    /// workgroup when `WG_Y = 1` (no per-lane gathers of frame-i features on drivers that
+    /// vectorise across invocations); no shared memory, no barriers.
+    Rows8x4,
+}
+
+impl VolumeKernelKind {
+    /// Outputs per invocation `[columns, rows]`.
+    pub fn block(self) -> [u32; 2] {
+        match self {
+            Self::Rows8x4 => [VOLUME_BLOCK, ROWS_BLOCK],
+            Self::Auto | Self::Block4x4 => [VOLUME_BLOCK, VOLUME_BLOCK],
+        }
+    }
+
+    /// The concrete kernel and workgroup for an adapter of `device_type` (when `self` or
+    /// `workgroup` is left to the adapter).
+    pub fn resolve(
+        self,
+        workgroup: Option<[u32; 2]>,
+        device_type: wgpu::DeviceType,
+    ) -> (Self, [u32; 2]) {
+        let cpu = device_type == wgpu::DeviceType::Cpu;
+        let kind = match self {
+            Self::Auto if cpu => Self::Rows8x4,
+            Self::Auto => Self::Block4x4,
+            k => k,
+        };
+        let wg = workgroup.unwrap_or(match kind {
+            Self::Rows8x4 => DEFAULT_CPU_VOLUME_WORKGROUP,
+            _ => DEFAULT_VOLUME_WORKGROUP,
+        });
+        (kind, wg)
+    }
+}
+
 /// Options of the GPU backend.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, Default)]
 pub struct GpuCorrOptions {
     /// Pyramid storage (default f32).
     pub storage: VolumeStorage,
-    /// Volume workgroup `[WG_X, WG_Y]` (default [`DEFAULT_VOLUME_WORKGROUP`]).
-    pub volume_workgroup: [u32; 2],
+    /// Volume kernel (default [`VolumeKernelKind::Auto`]: chosen per adapter).
+    pub volume_kernel: VolumeKernelKind,
+    /// Volume workgroup `[WG_X, WG_Y]` (None: the kernel's default for the adapter, see
+    /// [`VolumeKernelKind::resolve`]).
+    pub volume_workgroup: Option<[u32; 2]>,
     /// Cap on the bytes of one binding, below the device's limits (None: the device limits);
     /// smaller caps force more, smaller chunks.
     pub max_binding_bytes: Option<u64>,
-}
-
-impl Default for GpuCorrOptions {
-    fn default() -> Self {
-        Self {
-            storage: VolumeStorage::F32,
-            volume_workgroup: DEFAULT_VOLUME_WORKGROUP,
-            max_binding_bytes: None,
-        }
-    }
 }
 
 const VOLUME_BINDINGS: &[BindingKind] = &[
@@ -111,6 +156,18 @@ const SAMPLE_BINDINGS: &[BindingKind] = &[
 pub const CORR_VOLUME: KernelSpec = KernelSpec {
     shader: ShaderId::CorrVolume,
     entry: "corr_volume",
+    bindings: VOLUME_BINDINGS,
+};
+/// `corr_volume_rows` (f32 words).
+pub const CORR_VOLUME_ROWS: KernelSpec = KernelSpec {
+    shader: ShaderId::CorrVolume,
+    entry: "corr_volume_rows",
+    bindings: VOLUME_BINDINGS,
+};
+/// `corr_volume_rows_f16` (packed f16 words).
+pub const CORR_VOLUME_ROWS_F16: KernelSpec = KernelSpec {
+    shader: ShaderId::CorrVolume,
+    entry: "corr_volume_rows_f16",
     bindings: VOLUME_BINDINGS,
 };
 /// `corr_volume_f16` (packed f16 words).
@@ -167,11 +224,24 @@ pub const CORR_ALT: KernelSpec = KernelSpec {
 #[derive(Debug)]
 struct VolumeKernel {
     kernel: ComputeKernel,
+    kind: VolumeKernelKind,
     workgroup: [u32; 2],
 }
 
 impl VolumeKernel {
-    fn new(ctx: &GpuContext, spec: &KernelSpec, workgroup: [u32; 2]) -> Result<Self, CorrError> {
+    fn new(
+        ctx: &GpuContext,
+        kind: VolumeKernelKind,
+        storage: VolumeStorage,
+        workgroup: Option<[u32; 2]>,
+    ) -> Result<Self, CorrError> {
+        let (kind, workgroup) = kind.resolve(workgroup, ctx.info.device_type);
+        let spec = match (kind, storage) {
+            (VolumeKernelKind::Rows8x4, VolumeStorage::F32) => &CORR_VOLUME_ROWS,
+            (VolumeKernelKind::Rows8x4, VolumeStorage::F16) => &CORR_VOLUME_ROWS_F16,
+            (_, VolumeStorage::F32) => &CORR_VOLUME,
+            (_, VolumeStorage::F16) => &CORR_VOLUME_F16,
+        };
         let limits = ctx.limits();
         let [wx, wy] = workgroup;
         let ok = wx >= 1
@@ -204,7 +274,11 @@ impl VolumeKernel {
             [wx, wy, 1],
             &constants,
         )?;
-        Ok(Self { kernel, workgroup })
+        Ok(Self {
+            kernel,
+            kind,
+            workgroup,
+        })
     }
 }
 
@@ -298,7 +372,8 @@ impl<'a> GpuCorr<'a> {
         let f16 = options.storage == VolumeStorage::F16;
         let volume = VolumeKernel::new(
             ctx,
-            if f16 { &CORR_VOLUME_F16 } else { &CORR_VOLUME },
+            options.volume_kernel,
+            options.storage,
             options.volume_workgroup,
         )?;
         let pool = ctx
@@ -324,6 +399,11 @@ impl<'a> GpuCorr<'a> {
     /// The options in use.
     pub fn options(&self) -> &GpuCorrOptions {
         &self.options
+    }
+
+    /// The volume kernel and workgroup in use (the options resolved for this adapter).
+    pub fn volume_kernel(&self) -> (VolumeKernelKind, [u32; 2]) {
+        (self.volume.kind, self.volume.workgroup)
     }
 
     /// The largest binding allowed, bytes.
@@ -520,11 +600,11 @@ impl<'a> GpuCorr<'a> {
                     ..Default::default()
                 },
             )?;
-            let blocks = p.div_ceil(VOLUME_BLOCK as usize) as u64;
+            let [bx, by] = self.volume.kind.block();
             let [wx, wy] = self.volume.workgroup;
             let groups = [
-                dispatch_size(blocks, wx, self.max_wg())?,
-                dispatch_size(blocks, wy, self.max_wg())?,
+                dispatch_size(p.div_ceil(bx as usize) as u64, wx, self.max_wg())?,
+                dispatch_size(p.div_ceil(by as usize) as u64, wy, self.max_wg())?,
                 dispatch_size(ne as u64, 1, self.max_wg())?,
             ];
             let bg = self.volume.kernel.bind_group(

@@ -55,7 +55,7 @@ pub mod memory;
 pub mod reference;
 
 pub use cpu::CpuCorr;
-pub use gpu::{GpuCorr, GpuCorrOptions, GpuPyramid, VolumeStorage};
+pub use gpu::{GpuCorr, GpuCorrOptions, GpuPyramid, VolumeKernelKind, VolumeStorage};
 pub use memory::{CorrVariant, bytes_per_edge, choose_variant};
 
 use serde::{Deserialize, Serialize};

@@ -37,6 +37,88 @@ pub enum NetError {
         /// What went wrong.
         message: String,
     },
+    /// A model manifest could not be read or has a bad field.
+    #[error("model manifest {path}: {message}")]
+    Manifest {
+        /// The manifest file.
+        path: PathBuf,
+        /// The field and what was expected.
+        message: String,
+    },
+    /// A model file is missing or unreadable.
+    #[error("model `{model}`: file {path}: {message}")]
+    ModelFile {
+        /// The manifest name of the model.
+        model: String,
+        /// The model file.
+        path: PathBuf,
+        /// What went wrong.
+        message: String,
+    },
+    /// The model file's SHA-256 differs from the manifest's.
+    #[error("model `{model}`: file {path} has sha256 {actual}, the manifest expects {expected}")]
+    Checksum {
+        /// The manifest name of the model.
+        model: String,
+        /// The model file.
+        path: PathBuf,
+        /// The manifest's digest.
+        expected: String,
+        /// The file's digest.
+        actual: String,
+    },
+    /// The model's inputs or outputs do not match the manifest entry (name, rank, dtype or
+    /// a fixed dimension).
+    #[error("model `{model}` ({path}): {side} `{tensor}`: {message}")]
+    Signature {
+        /// The manifest name of the model.
+        model: String,
+        /// The model file.
+        path: PathBuf,
+        /// `input` or `output`.
+        side: &'static str,
+        /// The tensor name.
+        tensor: String,
+        /// What differs (expected vs found).
+        message: String,
+    },
+    /// The requested execution provider is not in this ONNX Runtime build, or failed to
+    /// register.
+    #[error("execution provider `{provider}`: {message} (this build has: {available})")]
+    Provider {
+        /// The provider asked for.
+        provider: String,
+        /// What went wrong.
+        message: String,
+        /// The providers this ONNX Runtime build offers.
+        available: String,
+    },
+    /// ONNX Runtime failed to create a session.
+    #[error("model `{model}` ({path}): ONNX Runtime could not open it: {message}")]
+    Session {
+        /// The manifest name of the model.
+        model: String,
+        /// The model file.
+        path: PathBuf,
+        /// ONNX Runtime's message.
+        message: String,
+    },
+    /// A tensor given to or returned by a model has the wrong shape or type.
+    #[error("model `{model}`: {message}")]
+    Tensor {
+        /// The manifest name of the model.
+        model: String,
+        /// Which tensor and what was expected.
+        message: String,
+    },
+    /// ONNX Runtime failed while running a model.
+    #[error("model `{model}`: run failed: {message}")]
+    Run {
+        /// The manifest name of the model.
+        model: String,
+        /// ONNX Runtime's message.
+        message: String,
+    },
 }
 
 /// What `densa info` reports about ONNX Runtime.
@@ -185,6 +267,25 @@ fn version_from_build_info(info: &str, path: &Path) -> String {
         .map(|s| s.trim_start_matches('.').to_string())
         .filter(|s| !s.is_empty())
         .unwrap_or_else(|| "unknown".into())
+}
+
+static ENVIRONMENT: OnceLock<Result<ort::environment::Environment, NetError>> = OnceLock::new();
+
+/// The process-wide ONNX Runtime environment sessions are built in (loads the library first
+/// with [`init`]).
+pub fn environment() -> Result<ort::environment::Environment, NetError> {
+    let (path, _) = init()?;
+    ENVIRONMENT
+        .get_or_init(|| {
+            ort::environment::init()
+                .with_name("densa")
+                .build()
+                .map_err(|e| NetError::RuntimeLoad {
+                    path: path.clone(),
+                    message: format!("creating the environment: {e}"),
+                })
+        })
+        .clone()
 }
 
 /// The status `densa info` prints: found or not, version, and why not.

@@ -22,6 +22,15 @@
 //!    keyframe, `cam_from_world = cam_from_ref · ref_from_world`, so it follows the
 //!    keyframe's refined pose (the trajectory filler).
 //!
+//! ## Prior mode
+//! `--mode prior` is monocular input plus a [`crate::prior::DepthPrior`]: at every new
+//! keyframe the prior predicts metric depth for the frame (never reading the dataset's own
+//! depth: only a simulated model does), which enters BA through the same RGB-D term as a
+//! depth sensor (`sensor_disp`, grid medians of the map). The robust scale fit sees the
+//! previous keyframe's BA-refined inverse depths carried into the new keyframe
+//! ([`crate::prior::BaDepths`]), so between metric references the prior follows the map's
+//! scale.
+//!
 //! ## Tracking loss
 //! A frame whose tracking has too few confident pixels ([`SystemTuning::min_tracked_fraction`])
 //! or whose BA failed is marked lost: it keeps the predicted pose, is listed in the summary,
@@ -29,6 +38,7 @@
 //! trajectory so far marked partial.
 
 pub mod output;
+pub mod stereo_init;
 
 use crate::Trajectory;
 use crate::ba::{self, BaConfig, Camera, DbaProblem, Edge as BaEdge, SensorDepth};
@@ -38,7 +48,7 @@ use crate::features::{FeatureExtractor, FeatureMap};
 use crate::geometry::{Intrinsics, Se3};
 use crate::io::Frame;
 use crate::update::{
-    ClassicalConfig, ClassicalOperator, EdgeImages, Luma, UpdateInput, UpdateOperator,
+    ClassicalConfig, ClassicalOperator, EdgeFrames, EdgeImages, Luma, UpdateInput, UpdateOperator,
 };
 use glam::{DVec2, DVec3};
 use image::RgbImage;
@@ -103,9 +113,12 @@ pub enum SlamError {
     /// An update operator error.
     #[error(transparent)]
     Update(#[from] crate::update::UpdateError),
-    /// The mode is not available yet.
-    #[error("mode `{0}` is not available yet: it needs the depth-prior networks (issue 6)")]
-    Unavailable(&'static str),
+    /// A network error (learned operator).
+    #[error(transparent)]
+    Net(#[from] crate::net::NetError),
+    /// A depth prior error (prior mode).
+    #[error(transparent)]
+    Prior(#[from] crate::prior::PriorError),
 }
 
 /// Engine settings that DROID-SLAM does not have (they replace its learned operator's
@@ -189,6 +202,8 @@ pub struct StageSecs {
     pub frontend: f64,
     /// Final global BA.
     pub backend: f64,
+    /// Depth prior (network or simulated model and scale recovery; prior mode).
+    pub prior: f64,
 }
 
 /// One processed frame.
@@ -203,6 +218,10 @@ struct FrameRecord {
 /// Per-frame data the system keeps for a keyframe.
 struct FrameData {
     tstamp_secs: f64,
+    /// The input frame index: a stable id for the learned operator's per-edge state.
+    frame_id: u64,
+    /// cnet's hidden-state init and context (learned operator only).
+    context: Option<crate::net::ContextMaps>,
     luma: Luma,
     features: FeatureMap,
     right: Option<(Luma, FeatureMap)>,
@@ -230,6 +249,9 @@ impl Keyframe {
             + feats(&d.features)
             + d.right.as_ref().map_or(0, |(l, f)| luma(l) + feats(f))
             + d.sensor_disp.as_ref().map_or(0, |v| v.len() * 8)
+            + d.context
+                .as_ref()
+                .map_or(0, crate::net::ContextMaps::memory_bytes)
             + d.color.as_raw().len()
             + self.disp.len() * 8
             + self.known.len()
@@ -242,6 +264,7 @@ impl Keyframe {
         self.data.features.data = Vec::new();
         self.data.right = None;
         self.data.sensor_disp = None;
+        self.data.context = None;
     }
 }
 
@@ -262,6 +285,8 @@ pub struct SlamResult {
     pub frames: usize,
     /// [`Slam::memory_bytes`] at the end of the run.
     pub memory_bytes: usize,
+    /// The depth prior's models and per-keyframe scale fits (prior mode).
+    pub prior: Option<crate::prior::PriorSummary>,
 }
 
 /// The SLAM engine: feed frames with [`Slam::track`], then call [`Slam::finish`].
@@ -274,6 +299,8 @@ pub struct Slam {
     gw: usize,
     gh: usize,
     extractor: FeatureExtractor,
+    /// fnet and cnet when the learned operator runs (features then come from fnet).
+    encoders: Option<(crate::net::FeatureNet, crate::net::ContextNet)>,
     operator: Box<dyn UpdateOperator>,
     corr: CpuCorr,
     corr_config: CorrConfig,
@@ -285,6 +312,7 @@ pub struct Slam {
     lost_in_row: usize,
     stages: StageSecs,
     stopped: Option<String>,
+    prior: Option<crate::prior::DepthPrior>,
 }
 
 fn secs_since(t: Instant) -> f64 {
@@ -302,8 +330,32 @@ impl Slam {
         rig: Option<Se3>,
     ) -> Result<Self, SlamError> {
         if mode == SlamMode::Prior {
-            return Err(SlamError::Unavailable("prior"));
+            return Err(SlamError::Input(
+                "prior mode needs a depth prior: build the system with Slam::with_prior".into(),
+            ));
         }
+        Self::build(config, mode, intrinsics, image_size, rig)
+    }
+
+    /// A prior-mode system: monocular frames plus `prior`'s metric depth in BA's depth term.
+    pub fn with_prior(
+        config: SlamConfig,
+        intrinsics: Intrinsics,
+        image_size: (u32, u32),
+        prior: crate::prior::DepthPrior,
+    ) -> Result<Self, SlamError> {
+        let mut slam = Self::build(config, SlamMode::Prior, intrinsics, image_size, None)?;
+        slam.prior = Some(prior);
+        Ok(slam)
+    }
+
+    fn build(
+        config: SlamConfig,
+        mode: SlamMode,
+        intrinsics: Intrinsics,
+        image_size: (u32, u32),
+        rig: Option<Se3>,
+    ) -> Result<Self, SlamError> {
         if mode == SlamMode::Stereo && rig.is_none() {
             return Err(SlamError::Input(
                 "stereo mode needs a dataset with a stereo rig (right images and a baseline)"
@@ -326,8 +378,10 @@ impl Slam {
             levels: config.corr.levels,
             radius: config.corr.radius,
         };
+        let (operator, encoders) = Self::operator_for(&config, tuning, stride)?;
         Ok(Self {
-            operator: Box::new(ClassicalOperator::new(tuning.operator)?),
+            operator,
+            encoders,
             corr: CpuCorr::new(corr_config)?,
             corr_config,
             config,
@@ -346,7 +400,64 @@ impl Slam {
             lost_in_row: 0,
             stages: StageSecs::default(),
             stopped: None,
+            prior: None,
         })
+    }
+
+    /// The update operator and, for the learned one, fnet and cnet (`config.update`).
+    #[allow(clippy::type_complexity)]
+    fn operator_for(
+        config: &SlamConfig,
+        tuning: SystemTuning,
+        stride: usize,
+    ) -> Result<
+        (
+            Box<dyn UpdateOperator>,
+            Option<(crate::net::FeatureNet, crate::net::ContextNet)>,
+        ),
+        SlamError,
+    > {
+        let settings = &config.update;
+        match settings.operator {
+            crate::update::OperatorKind::Classical => {
+                Ok((Box::new(ClassicalOperator::new(tuning.operator)?), None))
+            }
+            crate::update::OperatorKind::Learned => {
+                if stride != crate::net::tensor::NET_STRIDE {
+                    return Err(SlamError::Input(format!(
+                        "the learned operator needs features.stride = {}, got {stride}",
+                        crate::net::tensor::NET_STRIDE
+                    )));
+                }
+                let manifest = settings.manifest()?;
+                let dir = manifest.path.clone();
+                let crate::net::DroidNetworks { fnet, cnet, update } =
+                    crate::net::DroidNetworks::open(&dir, &settings.session_options())?;
+                tracing::info!(weights = %dir.display(), provider = settings.provider.as_str(), "learned update operator");
+                Ok((
+                    Box::new(crate::update::LearnedOperator::new(update)),
+                    Some((fnet, cnet)),
+                ))
+            }
+        }
+    }
+
+    /// Dimension of the correlated features (fnet's with the learned operator).
+    fn feature_dim(&self) -> usize {
+        match &self.encoders {
+            Some((fnet, _)) => fnet.dim(),
+            None => self.extractor.config().dim,
+        }
+    }
+
+    /// Features of one image: fnet's with the learned operator, else the weight-free ones.
+    fn features_of(&mut self, image: &RgbImage, luma: &Luma) -> Result<FeatureMap, SlamError> {
+        match &mut self.encoders {
+            Some((fnet, _)) => Ok(fnet.feature_map(image)?),
+            None => Ok(self
+                .extractor
+                .extract_luma(luma.width, luma.height, &luma.data)?),
+        }
     }
 
     /// Why the run stopped early, if it did.
@@ -373,13 +484,17 @@ impl Slam {
     fn prepare(&mut self, frame: &Frame) -> Result<FrameData, SlamError> {
         let t = Instant::now();
         let luma = Luma::from_rgb(&frame.image);
-        let features = self
-            .extractor
-            .extract_luma(luma.width, luma.height, &luma.data)?;
+        let features = self.features_of(&frame.image, &luma)?;
+        // cnet runs on every frame: whether it becomes a keyframe is known only after
+        // tracking (DROID-SLAM runs it on admitted frames only).
+        let context = match &mut self.encoders {
+            Some((_, cnet)) => Some(cnet.run(&[&frame.image])?),
+            None => None,
+        };
         let right = match (self.mode, &frame.right) {
             (SlamMode::Stereo, Some(img)) => {
                 let l = Luma::from_rgb(img);
-                let f = self.extractor.extract_luma(l.width, l.height, &l.data)?;
+                let f = self.features_of(img, &l)?;
                 Some((l, f))
             }
             (SlamMode::Stereo, None) => {
@@ -403,12 +518,47 @@ impl Slam {
         self.stages.features += secs_since(t);
         Ok(FrameData {
             tstamp_secs: frame.tstamp_secs,
+            frame_id: frame.index as u64,
+            context,
             luma,
             features,
             right,
             sensor_disp,
             color: image::imageops::thumbnail(&frame.image, self.gw as u32, self.gh as u32),
         })
+    }
+
+    /// Whether BA has a depth term (a sensor, or the prior's metric depth).
+    fn has_depth_term(&self) -> bool {
+        matches!(self.mode, SlamMode::Rgbd | SlamMode::Prior)
+    }
+
+    /// The prior's metric depth for `frame` as grid inverse depths; `ba` are the BA depths
+    /// carried into it (`disp`, `known`).
+    fn prior_disp(
+        &mut self,
+        frame: &Frame,
+        ba: Option<(&[f64], &[bool])>,
+    ) -> Result<Vec<f64>, SlamError> {
+        let t = Instant::now();
+        let (width, height, stride) = (self.gw, self.gh, self.stride);
+        let prior = self.prior.as_mut().ok_or_else(|| {
+            SlamError::Input("prior mode without a depth prior (use Slam::with_prior)".into())
+        })?;
+        let est = prior.estimate(
+            frame,
+            ba.map(|(disp, known)| crate::prior::BaDepths {
+                width,
+                height,
+                stride,
+                disp,
+                known,
+            }),
+        )?;
+        tracing::debug!(frame = frame.index, record = ?est.record, "depth prior");
+        let disp = self.grid_disp(&est.depth);
+        self.stages.prior += secs_since(t);
+        Ok(disp)
     }
 
     /// Inverse depth per grid cell: the median of the cell's valid depths (0 = none).
@@ -446,9 +596,13 @@ impl Slam {
         if self.stopped.is_some() {
             return Ok(());
         }
-        let data = self.prepare(frame)?;
+        let mut data = self.prepare(frame)?;
         if self.keyframes.is_empty() {
-            let (disp, known) = self.initial_disp(&data, None);
+            if self.mode == SlamMode::Prior {
+                data.sensor_disp = Some(self.prior_disp(frame, None)?);
+            }
+            let (mut disp, mut known) = self.initial_disp(&data, None);
+            self.stereo_start(&data, &mut disp, &mut known, true);
             self.keyframes.push(Keyframe {
                 data,
                 cam_from_world: Se3::IDENTITY,
@@ -500,7 +654,13 @@ impl Slam {
         let ref_pose = self.keyframes[r].cam_from_world;
         let is_keyframe = !lost && flow > self.config.filter.thresh_px;
         if is_keyframe {
-            let (disp, known) = self.initial_disp(&data, Some((r, pose)));
+            if self.mode == SlamMode::Prior {
+                // The previous keyframe's BA depths carried over feed the robust fit.
+                let (carried, carried_known) = self.carried_disp(r, pose);
+                data.sensor_disp = Some(self.prior_disp(frame, Some((&carried, &carried_known)))?);
+            }
+            let (mut disp, mut known) = self.initial_disp(&data, Some((r, pose)));
+            self.stereo_start(&data, &mut disp, &mut known, false);
             self.keyframes.push(Keyframe {
                 data,
                 cam_from_world: pose,
@@ -533,6 +693,64 @@ impl Slam {
             });
         }
         Ok(())
+    }
+
+    /// Keyframe `r`'s inverse depths at its known cells (measured or BA-estimated, never the
+    /// filled-in guesses) reprojected into a frame at `pose` (nearest cell, nearest point
+    /// wins); the mask says which cells received one.
+    fn carried_disp(&self, r: usize, pose: Se3) -> (Vec<f64>, Vec<bool>) {
+        let mut disp = vec![0.0f64; self.gw * self.gh];
+        let kf = &self.keyframes[r];
+        let j_from_i = pose * kf.cam_from_world.inverse();
+        for y in 0..self.gh {
+            for x in 0..self.gw {
+                let k = y * self.gw + x;
+                if !kf.known[k] || kf.disp[k] <= 0.0 {
+                    continue;
+                }
+                let p = self
+                    .grid_k
+                    .iproj(DVec2::new(x as f64, y as f64), kf.disp[k]);
+                let q = j_from_i.act_homogeneous(p);
+                if q.z <= 0.0 {
+                    continue;
+                }
+                let uv = self.grid_k.proj(q.truncate(), None);
+                let (u, v) = (uv.x.round(), uv.y.round());
+                if u < 0.0 || v < 0.0 || u >= self.gw as f64 || v >= self.gh as f64 {
+                    continue;
+                }
+                let c = v as usize * self.gw + u as usize;
+                disp[c] = disp[c].max(q.w / q.z);
+            }
+        }
+        let known = disp.iter().map(|d| *d > 0.0).collect();
+        (disp, known)
+    }
+
+    /// Stereo: the keyframe's own rectified pair gives starting depths
+    /// ([`stereo_init`]): every matched cell of the first keyframe, the cells not carried over
+    /// for later ones.
+    fn stereo_start(
+        &self,
+        data: &FrameData,
+        disp: &mut [f64],
+        known: &mut [bool],
+        first: bool,
+    ) {
+        let (Some(rig), Some((_, right))) = (self.rig, data.right.as_ref()) else {
+            return;
+        };
+        let baseline_m = -rig.translation.x;
+        let stereo = stereo_init::stereo_disp(
+            &data.features,
+            right,
+            self.grid_k.fx,
+            baseline_m,
+            &stereo_init::StereoInitConfig::default(),
+        );
+        let set = stereo_init::apply((&stereo.0, &stereo.1), disp, known, first);
+        tracing::debug!(cells = set, first, "stereo initialisation");
     }
 
     /// Initial inverse depths of a new keyframe: the sensor's where valid, else the previous
@@ -641,7 +859,7 @@ impl Slam {
         let mut pose = predicted;
         let stereo = self.rig.is_some() && data.right.is_some();
         let n_edges = if stereo { 2 } else { 1 };
-        let d = self.extractor.config().dim;
+        let d = self.feature_dim();
         // Feature maps [kf, frame, (frame right)].
         let mut fdata = Vec::with_capacity((2 + stereo as usize) * hw * d);
         fdata.extend_from_slice(&self.keyframes[r].data.features.data);
@@ -682,7 +900,16 @@ impl Slam {
                     target: rl,
                 });
             }
-            let input = self.update_input(n_edges, &corr, &coords, &valid, &images);
+            let kf_data = &self.keyframes[r].data;
+            let frames: Vec<EdgeFrames> = (0..n_edges)
+                .map(|e| EdgeFrames {
+                    source_id: kf_data.frame_id,
+                    target_id: data.frame_id,
+                    target_right: e == 1,
+                    context: kf_data.context.as_ref(),
+                })
+                .collect();
+            let input = self.update_input(n_edges, &corr, &coords, &valid, &images, &frames);
             let out = self.operator.update(&input)?;
             let mut out = out;
             for e in 0..n_edges {
@@ -767,18 +994,20 @@ impl Slam {
         coords: &'a [f32],
         valid: &'a [bool],
         images: &'a [EdgeImages<'a>],
+        frames: &'a [EdgeFrames<'a>],
     ) -> UpdateInput<'a> {
         UpdateInput {
             edges,
             height: self.gh,
             width: self.gw,
             corr_config: self.corr_config,
-            feature_dim: self.extractor.config().dim,
+            feature_dim: self.feature_dim(),
             corr,
             coords,
             valid,
             stride: self.stride,
             images: Some(images),
+            edge_frames: Some(frames),
         }
     }
 
@@ -828,7 +1057,7 @@ impl Slam {
     ) -> Result<(), SlamError> {
         let m = end - start;
         let hw = self.gw * self.gh;
-        let d = self.extractor.config().dim;
+        let d = self.feature_dim();
         let stereo = self.rig.is_some();
         // Local frame slots: keyframe a → a, its right image → m + a.
         let mut edges: Vec<BaEdge> = Vec::new();
@@ -874,7 +1103,7 @@ impl Slam {
         let mut coords = vec![0.0f32; ne * hw * 2];
         let mut valid = vec![false; ne * hw];
         let mut corr = vec![0.0f32; ne * hw * c];
-        let sensor = if self.mode == SlamMode::Rgbd {
+        let sensor = if self.has_depth_term() {
             Some(SensorDepth {
                 disps: (start..end)
                     .flat_map(|k| {
@@ -921,7 +1150,19 @@ impl Slam {
                     },
                 })
                 .collect();
-            let input = self.update_input(ne, &corr, &coords, &valid, &images);
+            let frames: Vec<EdgeFrames> = edges
+                .iter()
+                .map(|e| {
+                    let source = &self.keyframes[start + e.source].data;
+                    EdgeFrames {
+                        source_id: source.frame_id,
+                        target_id: self.keyframes[start + e.target].data.frame_id,
+                        target_right: e.target_camera == Camera::Right,
+                        context: source.context.as_ref(),
+                    }
+                })
+                .collect();
+            let input = self.update_input(ne, &corr, &coords, &valid, &images, &frames);
             let out = self.operator.update(&input)?;
             // η per frame: the operator's damping averaged over the edges leaving it.
             let mut eta = vec![0.0f64; m * hw];
@@ -974,7 +1215,7 @@ impl Slam {
                     .copy_from_slice(&problem.disps[a * hw..(a + 1) * hw]);
             }
             // Depths are now estimated by BA wherever an edge saw them.
-            if self.mode != SlamMode::Rgbd {
+            if !self.has_depth_term() {
                 for a in 0..m {
                     self.keyframes[start + a]
                         .known
@@ -1022,6 +1263,7 @@ impl Slam {
         let points = self.point_cloud();
         let memory_bytes = self.memory_bytes();
         Ok(SlamResult {
+            prior: self.prior.as_ref().map(crate::prior::DepthPrior::summary),
             memory_bytes,
             frames: self.records.len(),
             trajectory,

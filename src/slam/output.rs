@@ -74,6 +74,8 @@ pub struct RunSummary {
     pub accuracy: Option<AccuracySummary>,
     /// `ate_rmse_m`, repeated at the top level for scripts.
     pub ate_rmse_m: Option<f64>,
+    /// Prior mode: the scale recovery method, the model names and the per-keyframe fits.
+    pub prior: Option<crate::prior::PriorSummary>,
 }
 
 /// Peak resident set size from `/proc/self/status` (`VmHWM`), bytes.
@@ -97,6 +99,9 @@ pub struct RunOptions {
     pub backend: String,
     /// Adapter for the summary.
     pub adapter: Option<String>,
+    /// The depth prior's models (`--depth-model`, `--metric-model`); required by prior mode,
+    /// configured by `config.prior`.
+    pub prior: Option<crate::prior::PriorSpec>,
 }
 
 /// Errors of a run: bad setup, or an output that could not be written.
@@ -105,6 +110,9 @@ pub enum RunError {
     /// The system could not start.
     #[error(transparent)]
     Slam(#[from] SlamError),
+    /// The depth prior could not be set up.
+    #[error(transparent)]
+    Prior(#[from] crate::prior::PriorError),
     /// An output could not be written.
     #[error("writing {path}: {message}")]
     Write {
@@ -131,13 +139,27 @@ pub fn run_dataset(
 ) -> Result<(RunSummary, SlamResult), RunError> {
     let started = Instant::now();
     let rig = dataset.stereo().map(|s| s.right_from_left);
-    let mut slam = Slam::new(
-        options.config.clone(),
-        options.mode,
-        dataset.intrinsics(),
-        dataset.image_size(),
-        rig,
-    )?;
+    let mut slam = match (options.mode, &options.prior) {
+        (SlamMode::Prior, Some(spec)) => Slam::with_prior(
+            options.config.clone(),
+            dataset.intrinsics(),
+            dataset.image_size(),
+            crate::prior::DepthPrior::from_spec(spec, options.config.prior)?,
+        )?,
+        (SlamMode::Prior, None) => {
+            return Err(SlamError::Input(
+                "prior mode needs a depth model (--depth-model FILE or simulated[:seed])".into(),
+            )
+            .into());
+        }
+        _ => Slam::new(
+            options.config.clone(),
+            options.mode,
+            dataset.intrinsics(),
+            dataset.image_size(),
+            rig,
+        )?,
+    };
     let mut stop_reason = None;
     let mut input_s = 0.0;
     for i in 0..dataset.len() {
@@ -208,6 +230,7 @@ pub fn run_dataset(
         points: result.points.points.len(),
         ate_rmse_m: accuracy.as_ref().map(|a| a.ate_rmse_m),
         accuracy,
+        prior: result.prior.clone(),
     };
     write_outputs(&options.out, &summary, &result)?;
     Ok((summary, result))
@@ -273,6 +296,24 @@ impl RunSummary {
                 a.rpe_trans_rmse_m,
                 a.scale,
                 a.matched
+            );
+        }
+        if let Some(p) = &self.prior {
+            let fitted = p
+                .fits
+                .iter()
+                .filter(|f| f.status == crate::prior::FitStatus::Fitted)
+                .count();
+            s += &format!(
+                "prior: {} ({}{}) | {} calls, {} fitted\n",
+                p.method,
+                p.depth_model,
+                p.metric_model
+                    .as_ref()
+                    .map(|m| format!(" + {m}"))
+                    .unwrap_or_default(),
+                p.fits.len(),
+                fitted
             );
         }
         if let Some(m) = self.peak_rss_bytes {

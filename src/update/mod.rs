@@ -10,18 +10,20 @@
 //! - a damping `η ≥ 0` on the inverse depth of `p` (added to the diagonal `C` of the BA Hessian).
 //!
 //! Every operator feeds the same dense BA ([`crate::ba`]). [`classical::ClassicalOperator`] is
-//! weight-free and works out of the box; the learned ConvGRU (ONNX) implements the same trait
-//! in the networks issue.
+//! weight-free and works out of the box; [`learned::LearnedOperator`] runs DROID-SLAM's
+//! ConvGRU from ONNX and keeps a hidden state per edge (keyed by [`EdgeFrames`]).
 
 pub mod classical;
+pub mod learned;
 pub mod photometric;
 
 pub use classical::{ClassicalConfig, ClassicalOperator};
+pub use learned::{LearnedOperator, OperatorKind, UpdateSettings};
 pub use photometric::Luma;
 
 use crate::corr::CorrConfig;
 
-/// Errors of an update operator (bad input shapes).
+/// Errors of an update operator (bad input shapes, missing inputs, network failures).
 #[derive(Debug, thiserror::Error)]
 pub enum UpdateError {
     /// An input has the wrong size.
@@ -36,6 +38,17 @@ pub enum UpdateError {
         /// The expected shape.
         shape: &'static str,
     },
+    /// An input the operator needs was not given.
+    #[error("update operator `{operator}`: {message}")]
+    Missing {
+        /// The operator.
+        operator: &'static str,
+        /// What is missing.
+        message: String,
+    },
+    /// A network failed (learned operator).
+    #[error(transparent)]
+    Net(#[from] crate::net::NetError),
     /// A configuration value is out of range.
     #[error("update operator config: `{field}`: expected {expected}, got {value}")]
     Config {
@@ -55,6 +68,19 @@ pub struct EdgeImages<'a> {
     pub source: &'a Luma,
     /// Luma of the target frame `j` at input resolution.
     pub target: &'a Luma,
+}
+
+/// The frames of one edge, for operators that keep state per edge.
+#[derive(Clone, Copy, Debug)]
+pub struct EdgeFrames<'a> {
+    /// Stable id of the source frame `i` (its input frame index).
+    pub source_id: u64,
+    /// Stable id of the target frame `j`.
+    pub target_id: u64,
+    /// Whether the target is `j`'s right (stereo) image.
+    pub target_right: bool,
+    /// The source frame's context from cnet (`net`, `inp`), when the system runs networks.
+    pub context: Option<&'a crate::net::ContextMaps>,
 }
 
 /// What an operator sees for a batch of `E` edges on an `H x W` grid.
@@ -81,6 +107,9 @@ pub struct UpdateInput<'a> {
     pub stride: usize,
     /// Per edge images, when the operator may refine photometrically.
     pub images: Option<&'a [EdgeImages<'a>]>,
+    /// Per edge frame ids and source context, when the caller has them (the learned
+    /// operator needs them).
+    pub edge_frames: Option<&'a [EdgeFrames<'a>]>,
 }
 
 /// What an operator returns for a batch of edges.
