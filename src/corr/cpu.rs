@@ -208,6 +208,15 @@ impl CpuCorr {
         self.lookup_alt_impl(fmaps, edges, coords, out, Path::Fast)
     }
 
+    #[doc(hidden)]
+    pub fn xx_alt_gather(&self, f: &FeatureMaps<'_>, e: &[Edge], c: &[f32], o: &mut [f32]) -> Result<(), CorrError> {
+        self.lookup_alt_impl(f, e, c, o, Path::Gather)
+    }
+    #[doc(hidden)]
+    pub fn xx_lookup_gather(&self, p: &CorrPyramid, c: &[f32], o: &mut [f32]) {
+        self.sample_stored_impl(p, c, o, None, Path::Gather)
+    }
+
     fn lookup_alt_impl(
         &self,
         fmaps: &FeatureMaps<'_>,
@@ -574,26 +583,38 @@ const DOT_BLOCK: usize = 4;
 #[inline]
 fn dot_block(a: &[f32], b: &[f32]) -> [f32; DOT_BLOCK] {
     let d = a.len();
+    let (b0, rest) = b.split_at(d);
+    let (b1, rest) = rest.split_at(d);
+    let (b2, b3) = rest.split_at(d);
     let mut acc = [[0.0f32; DOT_LANES]; DOT_BLOCK];
-    let (a8, ar) = a.as_chunks::<DOT_LANES>();
-    let n8 = a8.len() * DOT_LANES;
-    let bq: [&[f32]; DOT_BLOCK] = std::array::from_fn(|q| &b[q * d..(q + 1) * d]);
-    let b8: [&[[f32; DOT_LANES]]; DOT_BLOCK] = std::array::from_fn(|q| bq[q].as_chunks().0);
-    for (i, x) in a8.iter().enumerate() {
-        for q in 0..DOT_BLOCK {
-            let y = &b8[q][i];
-            for l in 0..DOT_LANES {
-                acc[q][l] += x[l] * y[l];
-            }
+    let chunks = a
+        .chunks_exact(DOT_LANES)
+        .zip(b0.chunks_exact(DOT_LANES))
+        .zip(b1.chunks_exact(DOT_LANES))
+        .zip(b2.chunks_exact(DOT_LANES))
+        .zip(b3.chunks_exact(DOT_LANES));
+    for ((((x, y0), y1), y2), y3) in chunks {
+        for l in 0..DOT_LANES {
+            acc[0][l] += x[l] * y0[l];
+            acc[1][l] += x[l] * y1[l];
+            acc[2][l] += x[l] * y2[l];
+            acc[3][l] += x[l] * y3[l];
         }
     }
-    std::array::from_fn(|q| {
-        let mut tail = 0.0;
-        for (x, y) in ar.iter().zip(&bq[q][n8..]) {
-            tail += x * y;
+    let n8 = d / DOT_LANES * DOT_LANES;
+    let tail = |y: &[f32]| {
+        let mut t = 0.0;
+        for (x, y) in a[n8..].iter().zip(&y[n8..]) {
+            t += x * y;
         }
-        acc[q].iter().sum::<f32>() + tail
-    })
+        t
+    };
+    [
+        acc[0].iter().sum::<f32>() + tail(b0),
+        acc[1].iter().sum::<f32>() + tail(b1),
+        acc[2].iter().sum::<f32>() + tail(b2),
+        acc[3].iter().sum::<f32>() + tail(b3),
+    ]
 }
 
 /// `Σ a·b` with [`DOT_LANES`] independent accumulators.
@@ -766,6 +787,35 @@ fn prefetch_cell(data: &[f32], index: usize) {
     }
 }
 
+/// Window side of the default radius (DROID-SLAM r = 3), which gets a fixed-size
+/// interpolation the compiler vectorises.
+const DEFAULT_SIDE: usize = 2 * super::DEFAULT_RADIUS + 1;
+
+/// [`interpolate`] without the Jacobian for a window side `S` known at compile time: each
+/// grid row of `S` samples is computed with fixed-length (vectorisable) loops into a row-major
+/// scratch window, then stored in channel order (x offset major). Same expressions, same
+/// bits.
+#[inline]
+fn interpolate_fixed<const S: usize>(src: &[f32], stride: usize, w: [f32; 4], out: &mut [f32]) {
+    let [w00, w01, w10, w11] = w;
+    let mut rows = [[0.0f32; S]; S];
+    for (b, row) in rows.iter_mut().enumerate() {
+        let top = &src[b * stride..b * stride + S + 1];
+        let bottom = &src[(b + 1) * stride..(b + 1) * stride + S + 1];
+        let (t0, t1) = (&top[..S], &top[1..]);
+        let (b0, b1) = (&bottom[..S], &bottom[1..]);
+        for a in 0..S {
+            row[a] = w00 * t0[a] + w01 * t1[a] + w10 * b0[a] + w11 * b1[a];
+        }
+    }
+    let out = &mut out[..S * S];
+    for (a, col) in out.chunks_exact_mut(S).enumerate() {
+        for (b, o) in col.iter_mut().enumerate() {
+            *o = rows[b][a];
+        }
+    }
+}
+
 /// Zeroes one level's window (and its Jacobian).
 #[inline]
 fn zero_window(out: &mut [f32], jac: Option<&mut [f32]>) {
@@ -794,6 +844,10 @@ fn interpolate(
     let (w00, w01) = ((1.0 - fx) * (1.0 - fy), fx * (1.0 - fy));
     let (w10, w11) = ((1.0 - fx) * fy, fx * fy);
     let src = &src[base..base + s * stride + s + 1];
+    if jac.is_none() && s == DEFAULT_SIDE {
+        interpolate_fixed::<DEFAULT_SIDE>(src, stride, [w00, w01, w10, w11], out);
+        return;
+    }
     match jac {
         None => {
             for b in 0..s {

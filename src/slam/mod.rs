@@ -285,6 +285,8 @@ pub struct SlamResult {
     pub frames: usize,
     /// [`Slam::memory_bytes`] at the end of the run.
     pub memory_bytes: usize,
+    /// Proximity (non-neighbour) edges of the global backend pass.
+    pub backend_proximity_edges: usize,
     /// The depth prior's models and per-keyframe scale fits (prior mode).
     pub prior: Option<crate::prior::PriorSummary>,
 }
@@ -313,6 +315,8 @@ pub struct Slam {
     stages: StageSecs,
     stopped: Option<String>,
     prior: Option<crate::prior::DepthPrior>,
+    /// Proximity edges the last backend pass added.
+    backend_proximity_edges: usize,
 }
 
 fn secs_since(t: Instant) -> f64 {
@@ -400,6 +404,7 @@ impl Slam {
             lost_in_row: 0,
             stages: StageSecs::default(),
             stopped: None,
+            backend_proximity_edges: 0,
             prior: None,
         })
     }
@@ -1055,6 +1060,20 @@ impl Slam {
         fixed: usize,
         rounds: usize,
     ) -> Result<(), SlamError> {
+        self.window_ba_with(start, end, radius, &[], fixed, rounds)
+    }
+
+    /// [`Self::window_ba`] plus the edges `extra` (keyframe index pairs inside
+    /// `start..end`; pairs already within `radius` are not doubled).
+    fn window_ba_with(
+        &mut self,
+        start: usize,
+        end: usize,
+        radius: usize,
+        extra: &[(usize, usize)],
+        fixed: usize,
+        rounds: usize,
+    ) -> Result<(), SlamError> {
         let m = end - start;
         let hw = self.gw * self.gh;
         let d = self.feature_dim();
@@ -1071,7 +1090,17 @@ impl Slam {
                 edges.push(BaEdge::right(a, a));
             }
         }
+        for &(i, j) in extra {
+            if (start..end).contains(&i)
+                && (start..end).contains(&j)
+                && i != j
+                && i.abs_diff(j) > radius.max(1)
+            {
+                edges.push(BaEdge::new(i - start, j - start));
+            }
+        }
         edges.sort();
+        edges.dedup();
         if edges.is_empty() {
             return Ok(());
         }
@@ -1227,16 +1256,93 @@ impl Slam {
         Ok(())
     }
 
+    /// Mean induced flow (grid px) of keyframe `i`'s known cells under `j_from_i`; `None`
+    /// when fewer than a quarter of the cells land in front of the camera.
+    fn mean_flow(&self, i: usize, j_from_i: &Se3) -> Option<f64> {
+        let kf = &self.keyframes[i];
+        let (mut sum, mut count) = (0.0, 0usize);
+        for y in 0..self.gh {
+            for x in 0..self.gw {
+                let k = y * self.gw + x;
+                if !kf.known[k] {
+                    continue;
+                }
+                let p0 = DVec2::new(x as f64, y as f64);
+                let q = j_from_i.act_homogeneous(self.grid_k.iproj(p0, kf.disp[k]));
+                if q.z > ba::problem::DROID_MIN_DEPTH_RATIO {
+                    let uv = self.grid_k.proj(q.truncate(), None);
+                    if uv.is_finite() {
+                        sum += (uv - p0).length();
+                        count += 1;
+                    }
+                }
+            }
+        }
+        (count * 4 >= self.gw * self.gh).then(|| sum / count as f64)
+    }
+
+    /// DROID's frame distance of keyframes `i`, `j`: the mean induced flow in both
+    /// directions, mixing full motion and translation only (`graph.beta` on the full flow,
+    /// as `factor_graph.py`'s `distance(beta)`); infinite when either direction is
+    /// unobservable.
+    fn frame_distance(&self, i: usize, j: usize) -> f64 {
+        let beta = self.config.graph.beta;
+        let one_way = |a: usize, b: usize| -> Option<f64> {
+            let b_from_a =
+                self.keyframes[b].cam_from_world * self.keyframes[a].cam_from_world.inverse();
+            let full = self.mean_flow(a, &b_from_a)?;
+            let trans = self.mean_flow(a, &Se3::from_translation(b_from_a.translation))?;
+            Some(beta * full + (1.0 - beta) * trans)
+        };
+        match (one_way(i, j), one_way(j, i)) {
+            (Some(a), Some(b)) => 0.5 * (a + b),
+            _ => f64::INFINITY,
+        }
+    }
+
+    /// Proximity edges of the global backend over keyframes `start..end` (DROID's
+    /// `add_proximity_factors`, [`crate::graph`]): non-neighbour pairs by increasing frame
+    /// distance below `backend.thresh_px`, with non-maximum suppression `backend.nms` and at
+    /// most `backend.max_factors_per_keyframe` edges per keyframe in all. Both directions of
+    /// each accepted pair are returned; the temporal neighbours are left to the caller.
+    fn proximity_pairs(
+        &self,
+        start: usize,
+        end: usize,
+    ) -> Result<Vec<(usize, usize)>, SlamError> {
+        let b = &self.config.backend;
+        let mut graph: crate::graph::FactorGraph<()> = crate::graph::FactorGraph::new();
+        graph.add_neighborhood_factors(start, end, b.radius);
+        let mut params =
+            crate::graph::ProximityParams::new(start, start, end, b.radius, b.nms, b.thresh_px);
+        params.max_distance_px = self.config.graph.max_distance_px;
+        params.max_factors = Some(b.max_factors_per_keyframe * (end - start));
+        let distance = |i: usize, j: usize| self.frame_distance(i, j);
+        graph
+            .add_proximity_factors(&params, &distance)
+            .map_err(|e| SlamError::Input(format!("backend graph: {e}")))?;
+        Ok(graph
+            .edges()
+            .iter()
+            .filter(|e| e.ii != e.jj && e.ii.abs_diff(e.jj) > b.radius.max(1))
+            .map(|e| (e.ii, e.jj))
+            .collect())
+    }
+
     /// Runs the backend and returns every frame's pose, the keyframes and the point cloud.
     pub fn finish(mut self) -> Result<SlamResult, SlamError> {
         let t = Instant::now();
         let n = self.keyframes.len();
         let first_active = self.keyframes.iter().take_while(|k| k.frozen).count();
         if n - first_active >= 2 && self.tuning.backend_iters > 0 {
-            self.window_ba(
+            let proximity = self.proximity_pairs(first_active, n)?;
+            tracing::debug!(edges = proximity.len(), "backend proximity edges");
+            self.backend_proximity_edges = proximity.len();
+            self.window_ba_with(
                 first_active,
                 n,
                 self.config.backend.radius,
+                &proximity,
                 1,
                 self.tuning.backend_iters,
             )?;
@@ -1265,6 +1371,7 @@ impl Slam {
         Ok(SlamResult {
             prior: self.prior.as_ref().map(crate::prior::DepthPrior::summary),
             memory_bytes,
+            backend_proximity_edges: self.backend_proximity_edges,
             frames: self.records.len(),
             trajectory,
             keyframes,

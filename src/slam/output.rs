@@ -44,6 +44,8 @@ pub struct RunSummary {
     pub frames: usize,
     /// Keyframes at the end.
     pub keyframes: usize,
+    /// Proximity (non-neighbour) edges of the global backend pass.
+    pub backend_proximity_edges: usize,
     /// Frames tracked (not lost).
     pub tracked_frames: usize,
     /// Input indices of frames whose tracking was lost.
@@ -215,6 +217,7 @@ pub fn run_dataset(
         mode: options.mode,
         frames: result.frames,
         keyframes: result.keyframes.len(),
+        backend_proximity_edges: result.backend_proximity_edges,
         tracked_frames: result.frames - result.lost_frames.len(),
         lost_frames: result.lost_frames.clone(),
         partial: stop_reason.is_some(),
