@@ -29,7 +29,9 @@ use tracing_subscriber::EnvFilter;
                   Logging: -v / -vv, or RUST_LOG=densa=debug."
 )]
 struct Cli {
-    /// Compute backend: `auto` uses a GPU when one works and the CPU otherwise.
+    /// Compute backend: `auto` uses a hardware GPU when one works and the CPU otherwise (a
+    /// software adapter such as lavapipe is slower than the CPU backend); `gpu` uses any
+    /// working adapter, software ones included; `cpu` the CPU backend.
     #[arg(long, global = true, default_value = "auto", value_parser = parse_backend)]
     backend: BackendRequest,
     /// Pick the GPU adapter whose name contains this text (also: env DENSA_ADAPTER).
@@ -294,6 +296,21 @@ fn progress(len: u64, quiet: bool, what: &str) -> ProgressBar {
     bar
 }
 
+/// `println!` that ends the process quietly when stdout is closed early (`densa eval … | head`)
+/// instead of panicking, and reports any other write error.
+macro_rules! out {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        if let Err(e) = writeln!(std::io::stdout().lock(), $($arg)*) {
+            if e.kind() == std::io::ErrorKind::BrokenPipe {
+                std::process::exit(0);
+            }
+            eprintln!("error: writing to stdout: {e}");
+            std::process::exit(1);
+        }
+    }};
+}
+
 fn main() {
     let cli = Cli::parse();
     init_logging(cli.verbose, cli.quiet);
@@ -309,24 +326,29 @@ fn dispatch(cli: &Cli) -> Result<()> {
         ..GpuOptions::default()
     };
     match &cli.command {
-        Command::Demo(a) => demo(a, cpu_backend_name(cli.backend), cli.quiet),
-        Command::Run(a) => run(a, cpu_backend_name(cli.backend), cli.quiet),
+        Command::Demo(a) => demo(a, &backend_choice(cli), cli.quiet),
+        Command::Run(a) => run(a, &backend_choice(cli), cli.quiet),
         Command::Eval(a) => eval(a),
         Command::Bench(a) => bench(a, cli.backend),
         Command::Info(a) => info(a, &gpu_options, cli.backend),
     }
 }
 
-fn cpu_backend_name(request: BackendRequest) -> &'static str {
-    if request == BackendRequest::Gpu {
-        tracing::warn!(
-            "the SLAM system runs on the CPU backend for now; the GPU kernels serve correlation and the benches"
-        );
-    }
-    "cpu"
+/// `--backend` and `--adapter` for the SLAM system (resolved in
+/// `densa::slam::output::resolve_run_backend`).
+struct BackendChoice {
+    request: BackendRequest,
+    adapter: Option<String>,
 }
 
-fn demo(a: &DemoArgs, backend: &str, quiet: bool) -> Result<()> {
+fn backend_choice(cli: &Cli) -> BackendChoice {
+    BackendChoice {
+        request: cli.backend,
+        adapter: cli.adapter.clone(),
+    }
+}
+
+fn demo(a: &DemoArgs, backend: &BackendChoice, quiet: bool) -> Result<()> {
     let config = SimConfig {
         width: a.width,
         height: a.height,
@@ -375,18 +397,18 @@ fn demo(a: &DemoArgs, backend: &str, quiet: bool) -> Result<()> {
     let gt = scene.ground_truth();
     gt.write_tum(&a.out.join("groundtruth.tum"))?;
     write_ply(&a.out.join("points_gt.ply"), &cloud)?;
-    println!(
+    out!(
         "densa demo: synthetic room, {} frames of {}x{} ({:.2} s for the ground-truth cloud)",
         scene.len(),
         a.width,
         a.height,
         started.elapsed().as_secs_f64()
     );
-    println!(
+    out!(
         "  {}  ground-truth trajectory (TUM)",
         a.out.join("groundtruth.tum").display()
     );
-    println!(
+    out!(
         "  {}  {} points from the true depth",
         a.out.join("points_gt.ply").display(),
         cloud.points.len()
@@ -399,7 +421,7 @@ fn demo(a: &DemoArgs, backend: &str, quiet: bool) -> Result<()> {
     run_and_report(&dataset, mode, slam_config, prior, &a.out, backend, quiet)
 }
 
-fn run(a: &RunArgs, backend: &str, quiet: bool) -> Result<()> {
+fn run(a: &RunArgs, backend: &BackendChoice, quiet: bool) -> Result<()> {
     use densa::config::{Preset, SlamConfig};
     let format: densa::io::DatasetFormat = a
         .format
@@ -453,7 +475,7 @@ fn run_and_report(
     config: densa::config::SlamConfig,
     prior: Option<densa::prior::PriorSpec>,
     out: &std::path::Path,
-    backend: &str,
+    backend: &BackendChoice,
     quiet: bool,
 ) -> Result<()> {
     let (w, h) = dataset.image_size();
@@ -469,14 +491,14 @@ fn run_and_report(
         mode,
         config,
         out: out.to_path_buf(),
-        backend: backend.to_string(),
-        adapter: None,
+        backend: backend.request.as_str().to_string(),
+        adapter: backend.adapter.clone(),
         prior,
     };
     let (summary, _) = run_dataset(dataset, &options, |_| bar.inc(1))?;
     bar.finish_and_clear();
     print!("{}", summary.to_table());
-    println!("outputs in {}", out.display());
+    out!("outputs in {}", out.display());
     if summary.partial {
         bail!(
             "the run stopped early ({}); the trajectory so far was written and marked partial",
@@ -501,9 +523,9 @@ fn eval(a: &EvalArgs) -> Result<()> {
     };
     let report = densa::eval::evaluate(&gt, &est, &options)?;
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&report)?);
+        out!("{}", serde_json::to_string_pretty(&report)?);
     } else {
-        println!("{}", report.to_table());
+        out!("{}", report.to_table());
     }
     Ok(())
 }
@@ -521,9 +543,9 @@ fn bench(a: &BenchArgs, backend: BackendRequest) -> Result<()> {
             };
             let report = densa::corr::bench::run(&options)?;
             if a.json {
-                println!("{}", serde_json::to_string_pretty(&report)?);
+                out!("{}", serde_json::to_string_pretty(&report)?);
             } else {
-                println!("{}", report.table());
+                out!("{}", report.table());
             }
             Ok(())
         }
@@ -537,9 +559,9 @@ fn bench(a: &BenchArgs, backend: BackendRequest) -> Result<()> {
             };
             let report = densa::ba::bench::run(&options)?;
             if a.json {
-                println!("{}", serde_json::to_string_pretty(&report)?);
+                out!("{}", serde_json::to_string_pretty(&report)?);
             } else {
-                println!("{}", report.table());
+                out!("{}", report.table());
             }
             Ok(())
         }
@@ -551,7 +573,7 @@ fn bench(a: &BenchArgs, backend: BackendRequest) -> Result<()> {
             };
             let report = densa::net::bench::run(&options)?;
             if a.json {
-                println!("{}", serde_json::to_string_pretty(&report)?);
+                out!("{}", serde_json::to_string_pretty(&report)?);
             } else {
                 print!("{}", report.table());
             }
@@ -580,21 +602,21 @@ fn info(a: &InfoArgs, gpu_options: &GpuOptions, backend: BackendRequest) -> Resu
             "onnxruntime": ort,
             "cpu_threads": rayon::current_num_threads(),
         });
-        println!("{}", serde_json::to_string_pretty(&v)?);
+        out!("{}", serde_json::to_string_pretty(&v)?);
         return Ok(());
     }
-    println!("densa {}", env!("CARGO_PKG_VERSION"));
-    println!("backend (--backend {}): {resolved}", backend.as_str());
-    println!("CPU threads: {}", rayon::current_num_threads());
+    out!("densa {}", env!("CARGO_PKG_VERSION"));
+    out!("backend (--backend {}): {resolved}", backend.as_str());
+    out!("CPU threads: {}", rayon::current_num_threads());
     if adapters.is_empty() {
-        println!(
+        out!(
             "GPU adapters: none found (install a Vulkan driver, e.g. mesa-vulkan-drivers for lavapipe)"
         );
     }
     for (i, ad) in adapters.iter().enumerate() {
-        println!("GPU adapter {i}: {}", ad.short());
-        println!("  driver: {} {}", ad.driver, ad.driver_info);
-        println!(
+        out!("GPU adapter {i}: {}", ad.short());
+        out!("  driver: {} {}", ad.driver, ad.driver_info);
+        out!(
             "  limits: storage binding {} MiB, buffer {} MiB, workgroup storage {} KiB, invocations/workgroup {}, workgroup size {}x{}x{}, workgroups/dim {}, storage buffers/stage {}",
             ad.max_storage_buffer_binding_size >> 20,
             ad.max_buffer_size >> 20,
@@ -607,17 +629,17 @@ fn info(a: &InfoArgs, gpu_options: &GpuOptions, backend: BackendRequest) -> Resu
             ad.max_storage_buffers_per_shader_stage,
         );
         if let (Some(lo), Some(hi)) = (ad.subgroup_min_size, ad.subgroup_max_size) {
-            println!("  subgroups: {lo}..{hi}");
+            out!("  subgroups: {lo}..{hi}");
         }
-        println!("  features: {}", ad.features.join(", "));
+        out!("  features: {}", ad.features.join(", "));
     }
     match (&ort.version, &ort.path) {
-        (Some(v), Some(p)) => println!(
+        (Some(v), Some(p)) => out!(
             "ONNX Runtime: {v} at {} (ort needs API >= 1.{})",
             p.display(),
             ort.required_api_minor
         ),
-        _ => println!(
+        _ => out!(
             "ONNX Runtime: not available ({})",
             ort.error.as_deref().unwrap_or("unknown reason")
         ),

@@ -176,3 +176,28 @@ fn missing_onnxruntime_is_a_clear_status_not_a_panic() {
     assert!(err.contains("/nonexistent/libonnxruntime.so"), "{err}");
     assert!(v["onnxruntime"]["version"].is_null());
 }
+
+#[test]
+fn eval_into_a_closed_pipe_exits_quietly() {
+    // `densa eval … | head -1`: stdout closes early; the process must not panic.
+    let dir = tempfile::tempdir().unwrap();
+    let traj = dir.path().join("t.tum");
+    let mut text = String::new();
+    for k in 0..200 {
+        let a = k as f64 * 0.05;
+        text.push_str(&format!("{} {} {} {} 0 0 0 1\n", k as f64 * 0.1, a.cos(), a.sin(), 0.1 * a));
+    }
+    std::fs::write(&traj, text).unwrap();
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_densa"))
+        .args(["eval", traj.to_str().unwrap(), traj.to_str().unwrap()])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Close our end of stdout at once.
+    drop(child.stdout.take());
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!stderr.contains("panicked"), "stderr: {stderr}");
+    assert!(out.status.success(), "status {:?}, stderr: {stderr}", out.status);
+}
