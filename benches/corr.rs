@@ -91,9 +91,6 @@ fn cpu_benches(c: &mut Criterion) {
             g.bench_function(BenchmarkId::new("alt_lookup", n), |b| {
                 b.iter(|| cpu.lookup_alt_into(&fmaps, &e, &coords, &mut out).unwrap())
             });
-            g.bench_function(BenchmarkId::new("XXalt_gather", n), |b| {
-                b.iter(|| cpu.xx_alt_gather(&fmaps, &e, &coords, &mut out).unwrap())
-            });
         }
         if n == 8 {
             let p = (H * W) as u64;
@@ -110,9 +107,6 @@ fn cpu_benches(c: &mut Criterion) {
         let mut out = vec![0.0; n * H * W * config.channels()];
         g.bench_function(BenchmarkId::new("lookup", n), |b| {
             b.iter(|| cpu.lookup_into(black_box(&pyr), &coords, &mut out).unwrap())
-        });
-        g.bench_function(BenchmarkId::new("XXlookup_gather", n), |b| {
-            b.iter(|| cpu.xx_lookup_gather(black_box(&pyr), &coords, &mut out))
         });
     }
     g.finish();

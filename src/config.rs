@@ -358,6 +358,11 @@ pub struct BackendConfig {
     pub steps_second: usize,
     /// Edge budget per keyframe (`droid_backend.py`: `max_factors = 16 · t`).
     pub max_factors_per_keyframe: usize,
+    /// Add DROID's proximity edges (non-neighbour pairs by frame distance) to the global pass.
+    /// Off by default: with the weight-free operator they were measured to help little or hurt
+    /// (TUM fr1/rpy rgbd 41.6 → 39.4 mm, mono 31.7 → 33.7 mm, KITTI stereo 1.15 → 1.83 m);
+    /// the learned operator is where DROID uses them.
+    pub proximity: bool,
 }
 
 impl Default for BackendConfig {
@@ -369,6 +374,7 @@ impl Default for BackendConfig {
             steps_first: 7,
             steps_second: 12,
             max_factors_per_keyframe: 16,
+            proximity: false,
         }
     }
 }

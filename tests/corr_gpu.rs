@@ -198,8 +198,8 @@ fn workgroup_shapes_agree() {
                 volume_workgroup,
                 ..Default::default()
             };
-            let base = GpuCorr::new(&ctx, config, options(VolumeKernelKind::Block4x4, None))
-                .unwrap();
+            let base =
+                GpuCorr::new(&ctx, config, options(VolumeKernelKind::Block4x4, None)).unwrap();
             let want = base
                 .to_host(&base.build(&fmaps, &edges()).unwrap())
                 .unwrap();

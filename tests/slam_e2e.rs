@@ -12,6 +12,14 @@ use densa::slam::SlamMode;
 use densa::slam::output::{RunOptions, run_dataset};
 
 fn sim_run(mode: SlamMode, frames: usize) -> (densa::slam::output::RunSummary, tempfile::TempDir) {
+    sim_run_with(mode, frames, |_| {})
+}
+
+fn sim_run_with(
+    mode: SlamMode,
+    frames: usize,
+    tweak: impl FnOnce(&mut SlamConfig),
+) -> (densa::slam::output::RunSummary, tempfile::TempDir) {
     let scene = SimScene::new(&SimConfig {
         width: 160,
         height: 120,
@@ -23,6 +31,7 @@ fn sim_run(mode: SlamMode, frames: usize) -> (densa::slam::output::RunSummary, t
     let dataset = SimDataset::new(scene, mode == SlamMode::Stereo);
     let mut config = SlamConfig::default();
     config.input.resize = InputResize::None;
+    tweak(&mut config);
     let dir = tempfile::tempdir().unwrap();
     let options = RunOptions {
         mode,
@@ -87,6 +96,25 @@ fn sim_mono_end_to_end() {
         "mono sim ATE (Sim3) {} m",
         a.ate_rmse_m
     );
+}
+
+#[test]
+fn backend_proximity_edges_are_added_and_keep_accuracy() {
+    // Small motion thresholds give many keyframes, so non-neighbour pairs exist.
+    let (s, _dir) = sim_run_with(SlamMode::Rgbd, 48, |c| {
+        c.backend.proximity = true;
+        c.filter.thresh_px = 0.5;
+    });
+    println!("{}", s.to_table());
+    println!("proximity edges: {}", s.backend_proximity_edges);
+    assert!(s.keyframes > 6, "only {} keyframes", s.keyframes);
+    assert!(s.backend_proximity_edges > 0, "no proximity edge was added");
+    assert_eq!(s.tracked_frames, 48);
+    let a = s.accuracy.unwrap();
+    assert!(a.ate_rmse_m < 0.01, "rgbd sim ATE {} m", a.ate_rmse_m);
+    // Off by default: none.
+    let (s, _dir) = sim_run_with(SlamMode::Rgbd, 12, |c| c.filter.thresh_px = 0.5);
+    assert_eq!(s.backend_proximity_edges, 0);
 }
 
 #[test]

@@ -5,12 +5,19 @@
 //!   the GEMM's `alpha`, so no pass over the output follows. faer parallelises each GEMM
 //!   (`Par::rayon(0)`: rayon's pool).
 //! - Pooling: level `k` from level `k − 1`, 2×2 average with floor sizes, rows in parallel.
-//! - Lookup: per pixel and level, the `(2r + 2)²` cells around the window are gathered once
-//!   (0 outside the map) and every window sample is a bilinear combination of four of them
-//!   with the pixel's shared fractional weights (see [`super`] for the order of the channels
-//!   and the gradient convention). Pixels run in parallel.
+//! - Lookup: with integer offsets the `(2r + 1)²` samples of one level share the pixel's
+//!   fractional weights, so each is a bilinear mix of four of the `(2r + 2)²` cells around the
+//!   window (see [`super`] for the order of the channels and the gradient convention). An
+//!   interior window (no cell outside the map) reads the level row in place; a border window
+//!   first gathers the cells into a zero-padded grid. Pixels run in parallel in tasks of
+//!   consecutive pixels; within a task the cells of the pixel [`LOOKUP_PREFETCH_PIXELS`] ahead
+//!   are software-prefetched (the volume rows are scattered, so the lookup is bound by memory
+//!   latency), and the default radius gets a fixed-size, vectorised interpolation. Every path
+//!   evaluates the same expressions in the same order, so all give the same bits (tested).
+//! - VJP: fused per pixel (values and Jacobian on the stack), no `[E, H, W, C, 2]` array.
 //! - Alternate path: the same gather, but each cell is `<f_i(p), pool_k(f_j)(cell)> / sqrt(D)`
-//!   computed on the fly from the average-pooled target features.
+//!   computed on the fly from the average-pooled target features (compute-bound: `(2r + 2)²`
+//!   dot products of length D per pixel and level).
 //!
 //! All functions are deterministic: every output element is computed by one task in a fixed
 //! order, so results do not depend on the number of threads (faer's GEMM included, which
@@ -32,7 +39,7 @@ const POOL_ROWS_PER_TASK: usize = 64;
 const ALT_PIXELS_PER_TASK: usize = 16;
 /// Pixels ahead of the current one whose level rows the stored lookup prefetches (hides the
 /// memory latency of the scattered volume rows).
-const LOOKUP_PREFETCH_PIXELS: usize = 4;
+const LOOKUP_PREFETCH_PIXELS: usize = 8;
 /// Largest channel count `MAX_LEVELS · (2·MAX_RADIUS + 1)²` (per-pixel stack buffers).
 const MAX_CHANNELS: usize = MAX_LEVELS * (2 * MAX_RADIUS + 1) * (2 * MAX_RADIUS + 1);
 /// Largest gather grid `(2·MAX_RADIUS + 2)²`, kept on the stack.
@@ -205,26 +212,6 @@ impl CpuCorr {
         coords: &[f32],
         out: &mut [f32],
     ) -> Result<(), CorrError> {
-        self.lookup_alt_impl(fmaps, edges, coords, out, Path::Fast)
-    }
-
-    #[doc(hidden)]
-    pub fn xx_alt_gather(&self, f: &FeatureMaps<'_>, e: &[Edge], c: &[f32], o: &mut [f32]) -> Result<(), CorrError> {
-        self.lookup_alt_impl(f, e, c, o, Path::Gather)
-    }
-    #[doc(hidden)]
-    pub fn xx_lookup_gather(&self, p: &CorrPyramid, c: &[f32], o: &mut [f32]) {
-        self.sample_stored_impl(p, c, o, None, Path::Gather)
-    }
-
-    fn lookup_alt_impl(
-        &self,
-        fmaps: &FeatureMaps<'_>,
-        edges: &[Edge],
-        coords: &[f32],
-        out: &mut [f32],
-        path: Path,
-    ) -> Result<(), CorrError> {
         fmaps.check_edges(edges)?;
         let (h, w, d) = (fmaps.h(), fmaps.w(), fmaps.d());
         let hw = h * w;
@@ -264,14 +251,9 @@ impl CpuCorr {
                             continue;
                         };
                         let grid = &mut grid[..g * g];
-                        match path {
-                            Path::Fast => correlate_grid(grid, &pl, h2, w2, g, fi, fj, scale),
-                            Path::Gather => {
-                                gather_with(grid, pl.bx, pl.by, h2, w2, config.radius, |cell| {
-                                    dot(fi, &fj[cell * d..(cell + 1) * d]) * scale
-                                })
-                            }
-                        }
+                        gather_with(grid, pl.bx, pl.by, h2, w2, config.radius, |cell| {
+                            dot(fi, &fj[cell * d..(cell + 1) * d]) * scale
+                        });
                         interpolate(&config, &pl, grid, 0, g, win, None);
                     }
                 }
@@ -526,97 +508,6 @@ pub fn pool_fmap(fmap: &[f32], h: usize, w: usize, d: usize, levels: usize) -> V
     out
 }
 
-/// Fills the `g × g` grid with `<fi, fj(cell)> · scale` for the cells inside the `h2 × w2`
-/// map and 0 outside; the cells of one grid row are contiguous in `fj`, so they are correlated
-/// [`DOT_BLOCK`] at a time ([`dot_block`], the same sums as [`dot`]).
-#[allow(clippy::too_many_arguments)]
-#[inline]
-fn correlate_grid(
-    grid: &mut [f32],
-    pl: &Placement,
-    h2: usize,
-    w2: usize,
-    g: usize,
-    fi: &[f32],
-    fj: &[f32],
-    scale: f32,
-) {
-    let d = fi.len();
-    let x_lo = pl.bx.clamp(0, w2 as i64);
-    let x_hi = (pl.bx + g as i64).clamp(0, w2 as i64);
-    for gy in 0..g {
-        let dst = &mut grid[gy * g..(gy + 1) * g];
-        let cy = pl.by + gy as i64;
-        if cy < 0 || cy >= h2 as i64 || x_lo >= x_hi {
-            dst.fill(0.0);
-            continue;
-        }
-        let (start, end) = ((x_lo - pl.bx) as usize, (x_hi - pl.bx) as usize);
-        dst[..start].fill(0.0);
-        dst[end..].fill(0.0);
-        let first = cy as usize * w2 + x_lo as usize;
-        let cells = &fj[first * d..(first + end - start) * d];
-        let dst = &mut dst[start..end];
-        let mut blocks = dst.chunks_exact_mut(DOT_BLOCK);
-        let mut rows = cells.chunks_exact(DOT_BLOCK * d);
-        for (o, b) in (&mut blocks).zip(&mut rows) {
-            let v = dot_block(fi, b);
-            for (oq, vq) in o.iter_mut().zip(v) {
-                *oq = vq * scale;
-            }
-        }
-        for (o, b) in blocks
-            .into_remainder()
-            .iter_mut()
-            .zip(rows.remainder().chunks_exact(d))
-        {
-            *o = dot(fi, b) * scale;
-        }
-    }
-}
-
-/// Cells correlated together in [`dot_block`] (each load of `a` serves this many dots).
-const DOT_BLOCK: usize = 4;
-
-/// `[dot(a, b_q) for q in 0..DOT_BLOCK]` with `b = [b_0, b_1, ...]` contiguous, each summed in
-/// exactly the order of [`dot`] (so the results are bit-identical to it).
-#[inline]
-fn dot_block(a: &[f32], b: &[f32]) -> [f32; DOT_BLOCK] {
-    let d = a.len();
-    let (b0, rest) = b.split_at(d);
-    let (b1, rest) = rest.split_at(d);
-    let (b2, b3) = rest.split_at(d);
-    let mut acc = [[0.0f32; DOT_LANES]; DOT_BLOCK];
-    let chunks = a
-        .chunks_exact(DOT_LANES)
-        .zip(b0.chunks_exact(DOT_LANES))
-        .zip(b1.chunks_exact(DOT_LANES))
-        .zip(b2.chunks_exact(DOT_LANES))
-        .zip(b3.chunks_exact(DOT_LANES));
-    for ((((x, y0), y1), y2), y3) in chunks {
-        for l in 0..DOT_LANES {
-            acc[0][l] += x[l] * y0[l];
-            acc[1][l] += x[l] * y1[l];
-            acc[2][l] += x[l] * y2[l];
-            acc[3][l] += x[l] * y3[l];
-        }
-    }
-    let n8 = d / DOT_LANES * DOT_LANES;
-    let tail = |y: &[f32]| {
-        let mut t = 0.0;
-        for (x, y) in a[n8..].iter().zip(&y[n8..]) {
-            t += x * y;
-        }
-        t
-    };
-    [
-        acc[0].iter().sum::<f32>() + tail(b0),
-        acc[1].iter().sum::<f32>() + tail(b1),
-        acc[2].iter().sum::<f32>() + tail(b2),
-        acc[3].iter().sum::<f32>() + tail(b3),
-    ]
-}
-
 /// `Σ a·b` with [`DOT_LANES`] independent accumulators.
 #[inline]
 fn dot(a: &[f32], b: &[f32]) -> f32 {
@@ -690,12 +581,12 @@ fn gather_with(
     }
 }
 
-/// Which sampling path to take (the fast one everywhere in production; the gather path is the
-/// plain reference the fast one is tested against, bit for bit).
+/// Which sampling path the stored lookup takes (the fast one everywhere in production; the
+/// gather path is the plain reference the fast one is tested against, bit for bit).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum Path {
-    /// Interior windows read the level row directly (stored) or in blocked dot products
-    /// (alternate), after a software prefetch of the next pixels' rows (stored).
+    /// Interior windows read the level row in place, after a software prefetch of the cells
+    /// of the pixels ahead.
     Fast,
     /// Every window is first gathered into a zero-padded grid, one cell at a time.
     #[cfg_attr(not(test), allow(dead_code))]
@@ -722,7 +613,14 @@ impl Placement {
     /// The placement at level `k`, or None when every sample reads 0 (a far or non-finite
     /// coordinate, or an empty level).
     #[inline]
-    fn new(config: &CorrConfig, level: usize, x: f32, y: f32, h2: usize, w2: usize) -> Option<Self> {
+    fn new(
+        config: &CorrConfig,
+        level: usize,
+        x: f32,
+        y: f32,
+        h2: usize,
+        w2: usize,
+    ) -> Option<Self> {
         let far = !(x.abs() < FAR_COORD_PX && y.abs() < FAR_COORD_PX);
         if far || h2 == 0 || w2 == 0 {
             return None;
@@ -854,7 +752,8 @@ fn interpolate(
                 let top = &src[b * stride..b * stride + s + 1];
                 let bottom = &src[(b + 1) * stride..(b + 1) * stride + s + 1];
                 for a in 0..s {
-                    out[a * s + b] = w00 * top[a] + w01 * top[a + 1] + w10 * bottom[a] + w11 * bottom[a + 1];
+                    out[a * s + b] =
+                        w00 * top[a] + w01 * top[a + 1] + w10 * bottom[a] + w11 * bottom[a + 1];
                 }
             }
         }
@@ -945,25 +844,6 @@ mod tests {
                     })
                     .collect();
                 assert_eq!(bits(&vjp), bits(&reduced), "{h}x{w} {config:?}: vjp");
-                // Alternate path.
-                let (mut af, mut asl) = (vec![0.0; len], vec![0.0; len]);
-                cpu.lookup_alt_impl(&fmaps, &edges(), &xy, &mut af, Path::Fast)
-                    .unwrap();
-                cpu.lookup_alt_impl(&fmaps, &edges(), &xy, &mut asl, Path::Gather)
-                    .unwrap();
-                assert_eq!(bits(&af), bits(&asl), "{h}x{w} {config:?}: alt");
-            }
-        }
-    }
-
-    #[test]
-    fn dot_block_equals_dot_bit_for_bit() {
-        for d in [4usize, 8, 12, 128, 132] {
-            let a = reference::random_features(1, 1, 1, 1, d);
-            let b = reference::random_features(2, 1, 1, DOT_BLOCK, d);
-            let v = dot_block(&a, &b);
-            for (q, vq) in v.iter().enumerate() {
-                assert_eq!(vq.to_bits(), dot(&a, &b[q * d..(q + 1) * d]).to_bits(), "d {d}");
             }
         }
     }

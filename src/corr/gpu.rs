@@ -2,10 +2,15 @@
 //! on-the-fly path, with batches of edges split to respect the device's binding limits.
 //!
 //! ## Kernels (`shaders/corr_*.wgsl`)
-//! - `corr_volume` / `corr_volume_f16`: register-blocked GEMM, each invocation a 4×4 block of
-//!   `C` from vec4 loads along D; the workgroup shape `[WG_X, WG_Y]` is a WGSL `override`
-//!   set from [`GpuCorrOptions::volume_workgroup`] (tile `4·WG_X × 4·WG_Y`), so real GPUs
-//!   can pick their own; one dispatch covers every edge of a chunk (`z` = edge).
+//! - `corr_volume` / `corr_volume_f16` ([`VolumeKernelKind::Block4x4`]): register-blocked
+//!   GEMM, each invocation a 4×4 block of `C` from vec4 loads along D.
+//!   `corr_volume_rows` / `corr_volume_rows_f16` ([`VolumeKernelKind::Rows8x4`], the default
+//!   on CPU adapters): 8 rows × 4 columns per invocation, the rows taken from the workgroup id
+//!   (uniform over a workgroup when `WG_Y = 1`), 12 vec4 loads per 128 multiply-adds instead of
+//!   8 per 64; neither uses shared memory or barriers (very expensive on lavapipe). Both sum in
+//!   the same order, so they give the same bits. The workgroup shape `[WG_X, WG_Y]` is a WGSL
+//!   `override` set from [`GpuCorrOptions::volume_workgroup`] (default per adapter, see
+//!   [`VolumeKernelKind::resolve`]); one dispatch covers every edge of a chunk (`z` = edge).
 //! - `corr_pool` / `corr_pool_f16`: level `k` from `k − 1` (2×2 average, floor sizes).
 //! - `corr_sample` / `corr_sample_f16`: one level of the lookup, one invocation per pixel.
 //! - `corr_pool_fmap`, `corr_alt`: the feature pyramid of the chunk's frames and the
@@ -74,7 +79,9 @@ pub enum VolumeStorage {
 }
 
 /// The volume GEMM kernel (`shaders/corr_volume.wgsl`).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[derive(
+    Clone, Copy, Debug, Default, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize,
+)]
 pub enum VolumeKernelKind {
     /// The adapter's default: [`Self::Rows8x4`] with [`DEFAULT_CPU_VOLUME_WORKGROUP`] on CPU
     /// adapters (lavapipe / llvmpipe, where it was measured fastest), [`Self::Block4x4`] with
