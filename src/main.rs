@@ -257,6 +257,10 @@ struct BenchArgs {
     /// Print JSON.
     #[arg(long)]
     json: bool,
+    /// corr only: the shapes to time, `EDGESxHxW` comma-separated (default: 1, 8, 32 edges at
+    /// 48x64 and 30x40).
+    #[arg(long)]
+    shapes: Option<String>,
 }
 
 #[derive(Args, Debug)]
@@ -534,12 +538,15 @@ fn bench(a: &BenchArgs, backend: BackendRequest) -> Result<()> {
     let gpu = backend != BackendRequest::Cpu;
     match a.what.as_str() {
         "corr" => {
+            let defaults = densa::corr::bench::BenchOptions::default();
             let options = densa::corr::bench::BenchOptions {
                 gpu,
-                repeats: a
-                    .repeats
-                    .unwrap_or(densa::corr::bench::BenchOptions::default().repeats),
-                ..densa::corr::bench::BenchOptions::default()
+                repeats: a.repeats.unwrap_or(defaults.repeats),
+                shapes: match &a.shapes {
+                    Some(s) => densa::corr::bench::parse_shapes(s)?,
+                    None => defaults.shapes.clone(),
+                },
+                ..defaults
             };
             let report = densa::corr::bench::run(&options)?;
             if a.json {
