@@ -5,6 +5,8 @@
 //! Tests skip with "skipping: ..." only when the ONNX Runtime library is missing; with
 //! `DENSA_REQUIRE_ORT=1` a missing library fails them instead.
 
+mod common;
+
 use densa::net::manifest::Manifest;
 use densa::net::session::{NetSession, SessionOptions, TensorInput};
 use densa::net::update::UpdateNetInput;
@@ -19,19 +21,6 @@ fn fixture_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/net")
 }
 
-fn ort_available() -> bool {
-    match densa::net::runtime::init() {
-        Ok(_) => true,
-        Err(e) => {
-            assert!(
-                std::env::var("DENSA_REQUIRE_ORT").as_deref() != Ok("1"),
-                "DENSA_REQUIRE_ORT=1 but ONNX Runtime is unavailable: {e}"
-            );
-            eprintln!("skipping: {e}");
-            false
-        }
-    }
-}
 
 /// One reference tensor from `reference.json` (raw little-endian values).
 struct Ref {
@@ -107,7 +96,7 @@ fn manifest() -> Manifest {
 
 #[test]
 fn fnet_matches_pytorch() {
-    if !ort_available() {
+    if !common::ort_available() {
         return;
     }
     let refs = references();
@@ -132,7 +121,7 @@ fn fnet_matches_pytorch() {
 
 #[test]
 fn cnet_matches_pytorch() {
-    if !ort_available() {
+    if !common::ort_available() {
         return;
     }
     let refs = references();
@@ -171,7 +160,7 @@ fn update_input<'a>(refs: &'a BTreeMap<String, Ref>) -> UpdateNetInput<'a> {
 
 #[test]
 fn update_matches_pytorch() {
-    if !ort_available() {
+    if !common::ort_available() {
         return;
     }
     let refs = references();
@@ -196,7 +185,7 @@ fn update_matches_pytorch() {
 /// depends only on its own edges (running the last edge alone gives the same numbers).
 #[test]
 fn update_pools_over_edges_with_the_same_source() {
-    if !ort_available() {
+    if !common::ort_available() {
         return;
     }
     let refs = references();
@@ -240,7 +229,7 @@ fn update_pools_over_edges_with_the_same_source() {
 
 #[test]
 fn the_three_models_open_together() {
-    if !ort_available() {
+    if !common::ort_available() {
         return;
     }
     let nets = DroidNetworks::open(&fixture_dir(), &SessionOptions::default()).unwrap();
@@ -276,7 +265,7 @@ fn open_fnet(m: &Manifest) -> Result<NetSession, NetError> {
 
 #[test]
 fn load_time_errors_are_named() {
-    if !ort_available() {
+    if !common::ort_available() {
         return;
     }
     let (_d, m) = edited_manifest(|s| s);
@@ -341,7 +330,7 @@ fn load_time_errors_are_named() {
 
 #[test]
 fn run_time_shape_errors_are_named() {
-    if !ort_available() {
+    if !common::ort_available() {
         return;
     }
     let mut s = open_fnet(&manifest()).unwrap();
@@ -364,7 +353,7 @@ fn run_time_shape_errors_are_named() {
 
 #[test]
 fn unavailable_provider_is_an_error_not_a_fallback() {
-    if !ort_available() {
+    if !common::ort_available() {
         return;
     }
     use densa::net::ExecutionProvider;
@@ -477,7 +466,7 @@ fn learned_sim_run(weights: &Path) -> Result<(Vec<[f64; 8]>, tempfile::TempDir),
 /// is deterministic and gives finite poses, not its accuracy.
 #[test]
 fn learned_operator_runs_a_short_sim_sequence_deterministically() {
-    if !ort_available() {
+    if !common::ort_available() {
         return;
     }
     let (a, _da) = learned_sim_run(&fixture_dir()).unwrap();
@@ -489,7 +478,7 @@ fn learned_operator_runs_a_short_sim_sequence_deterministically() {
 
 #[test]
 fn learned_operator_with_a_missing_or_broken_folder_is_a_clear_error() {
-    if !ort_available() {
+    if !common::ort_available() {
         return;
     }
     let e = learned_sim_run(Path::new("/nonexistent/weights")).unwrap_err();
@@ -516,7 +505,7 @@ fn learned_operator_with_a_missing_or_broken_folder_is_a_clear_error() {
 fn learned_operator_keeps_state_per_edge() {
     use densa::corr::CorrConfig;
     use densa::update::{EdgeFrames, LearnedOperator, UpdateInput, UpdateOperator};
-    if !ort_available() {
+    if !common::ort_available() {
         return;
     }
     let refs = references();

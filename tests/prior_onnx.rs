@@ -22,19 +22,6 @@ fn fixture(name: &str) -> PathBuf {
         .join(name)
 }
 
-fn ort_available() -> bool {
-    match densa::net::runtime::init() {
-        Ok(_) => true,
-        Err(e) => {
-            assert!(
-                std::env::var("DENSA_REQUIRE_ORT").as_deref() != Ok("1"),
-                "DENSA_REQUIRE_ORT=1 but ONNX Runtime is unavailable: {e}"
-            );
-            eprintln!("skipping: {e}");
-            false
-        }
-    }
-}
 
 fn frame_from_u8(bytes: &[u8], w: u32, h: u32) -> Frame {
     Frame {
@@ -49,7 +36,7 @@ fn frame_from_u8(bytes: &[u8], w: u32, h: u32) -> Frame {
 
 #[test]
 fn tiny_models_match_pytorch() {
-    if !ort_available() {
+    if !common::ort_available() {
         return;
     }
     for (name, output) in [
@@ -141,7 +128,7 @@ fn densa() -> std::process::Command {
 
 #[test]
 fn cli_demo_prior_with_tiny_onnx_models() {
-    if !ort_available() {
+    if !common::ort_available() {
         return;
     }
     let out = tempfile::tempdir().unwrap();
@@ -176,7 +163,7 @@ fn cli_run_prior_on_tum_with_tiny_onnx_and_simulated() {
     };
     let dir = root.join("tum_rgbd_fr1_rpy");
     let mut models: Vec<Vec<std::ffi::OsString>> = vec![vec!["simulated".into()]];
-    if ort_available() {
+    if common::ort_available() {
         models.push(vec![
             fixture("tiny_midas.onnx").into(),
             "--metric-model".into(),

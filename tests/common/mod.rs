@@ -114,3 +114,19 @@ pub fn data_root(test: &str) -> Option<PathBuf> {
         None
     }
 }
+
+/// Whether ONNX Runtime loads; without it a test prints "skipping: …" and returns, unless
+/// `DENSA_REQUIRE_ORT=1` (as CI sets), where a missing runtime fails the test.
+pub fn ort_available() -> bool {
+    match densa::net::runtime::init() {
+        Ok(_) => true,
+        Err(e) => {
+            assert!(
+                std::env::var("DENSA_REQUIRE_ORT").as_deref() != Ok("1"),
+                "DENSA_REQUIRE_ORT=1 but ONNX Runtime is unavailable: {e}"
+            );
+            eprintln!("skipping: {e}");
+            false
+        }
+    }
+}
