@@ -22,6 +22,15 @@
 //!    keyframe, `cam_from_world = cam_from_ref · ref_from_world`, so it follows the
 //!    keyframe's refined pose (the trajectory filler).
 //!
+//! ## Backends
+//! On the CPU backend every BA is [`crate::ba::solve`] (f64) and every correlation lookup
+//! [`CpuCorr::lookup_alt_into`]. With a GPU context ([`Slam::set_gpu`], chosen from
+//! `--backend` by [`output::resolve_run_backend`]) the same problems go to
+//! [`crate::ba::gpu::solve_with`] (f32 kernels, pose system in f64 on the host) and to
+//! [`crate::corr::GpuCorr`]'s on-the-fly lookup; features, the update operator and the graph
+//! logic stay on the CPU. Both backends are deterministic; they agree to f32 rounding
+//! (`tests/slam_gpu.rs`).
+//!
 //! ## Prior mode
 //! `--mode prior` is monocular input plus a [`crate::prior::DepthPrior`]: at every new
 //! keyframe the prior predicts metric depth for the frame (never reading the dataset's own
@@ -46,12 +55,14 @@ use crate::config::SlamConfig;
 use crate::corr::{CorrConfig, CpuCorr, Edge as CorrEdge, FeatureMaps};
 use crate::features::{FeatureExtractor, FeatureMap};
 use crate::geometry::{Intrinsics, Se3};
+use crate::gpu::GpuContext;
 use crate::io::Frame;
 use crate::update::{
     ClassicalConfig, ClassicalOperator, EdgeFrames, EdgeImages, Luma, UpdateInput, UpdateOperator,
 };
 use glam::{DVec2, DVec3};
 use image::RgbImage;
+use std::sync::Arc;
 use std::time::Instant;
 
 /// Which sensors a run uses.
@@ -119,6 +130,9 @@ pub enum SlamError {
     /// A depth prior error (prior mode).
     #[error(transparent)]
     Prior(#[from] crate::prior::PriorError),
+    /// The GPU backend could not start (`--backend gpu` without a working adapter).
+    #[error(transparent)]
+    Gpu(#[from] crate::gpu::GpuError),
 }
 
 /// Engine settings that DROID-SLAM does not have (they replace its learned operator's
@@ -171,6 +185,10 @@ pub const DEFAULT_MIN_TRACKED_FRACTION: f64 = 0.05;
 pub const DEFAULT_CONFIDENT_WEIGHT: f32 = 0.1;
 /// Default lost frames in a row before the run stops.
 pub const DEFAULT_MAX_LOST_FRAMES: usize = 10;
+/// [`Slam::backend_name`] on the GPU (the name `summary.json` reports).
+pub const BACKEND_WGPU: &str = "wgpu";
+/// [`Slam::backend_name`] on the CPU.
+pub const BACKEND_CPU: &str = "cpu";
 /// Inverse depth given to pixels without any depth information (1/m).
 const DEFAULT_DISP: f64 = 0.5;
 
@@ -317,6 +335,9 @@ pub struct Slam {
     prior: Option<crate::prior::DepthPrior>,
     /// Proximity edges the last backend pass added.
     backend_proximity_edges: usize,
+    /// The GPU backend: every BA and on-the-fly correlation lookup runs there when set
+    /// ([`Slam::set_gpu`]); `None` is the CPU backend.
+    gpu: Option<Arc<GpuContext>>,
 }
 
 fn secs_since(t: Instant) -> f64 {
@@ -406,6 +427,7 @@ impl Slam {
             stopped: None,
             backend_proximity_edges: 0,
             prior: None,
+            gpu: None,
         })
     }
 
@@ -463,6 +485,84 @@ impl Slam {
                 .extractor
                 .extract_luma(luma.width, luma.height, &luma.data)?),
         }
+    }
+
+    /// Runs every bundle adjustment ([`crate::ba::gpu`], f32 kernels) and every on-the-fly
+    /// correlation lookup ([`crate::corr::GpuCorr`]) on `gpu` from now on; `None` returns to
+    /// the CPU backend. The update operator and the features stay on the CPU.
+    pub fn set_gpu(&mut self, gpu: Option<Arc<GpuContext>>) {
+        self.gpu = gpu;
+    }
+
+    /// The GPU context in use, if any.
+    pub fn gpu(&self) -> Option<&GpuContext> {
+        self.gpu.as_deref()
+    }
+
+    /// The compute backend in use: [`BACKEND_WGPU`] or [`BACKEND_CPU`].
+    pub fn backend_name(&self) -> &'static str {
+        if self.gpu.is_some() {
+            BACKEND_WGPU
+        } else {
+            BACKEND_CPU
+        }
+    }
+
+    /// The backend's bundle adjustment: [`crate::ba::gpu::solve_with`] on the GPU (workgroup
+    /// reduction chosen by the adapter), [`crate::ba::solve`] on the CPU.
+    fn solve_ba(
+        &self,
+        problem: &mut DbaProblem,
+        config: &BaConfig,
+    ) -> Result<ba::BaReport, SlamError> {
+        Ok(match &self.gpu {
+            Some(ctx) => ba::gpu::solve_with(ctx, problem, config, ba::gpu::Reduction::Auto)?,
+            None => ba::solve(problem, config)?,
+        })
+    }
+
+    /// The GPU correlation on `ctx` (`None` without a GPU). Building one compiles its
+    /// volume pipeline (about 15 ms on lavapipe), so callers build it once per frame or
+    /// window, not per lookup.
+    fn gpu_corr<'g>(
+        &self,
+        ctx: Option<&'g GpuContext>,
+    ) -> Result<Option<crate::corr::GpuCorr<'g>>, SlamError> {
+        Ok(ctx
+            .map(|c| {
+                crate::corr::GpuCorr::new(
+                    c,
+                    self.corr_config,
+                    crate::corr::GpuCorrOptions::default(),
+                )
+            })
+            .transpose()?)
+    }
+
+    /// The backend's on-the-fly correlation lookup into `out` `[E, H, W, C]`: `gpu`'s when
+    /// given, else the CPU's (the same semantics: [`crate::corr::CorrBackend::lookup_alt`]).
+    fn corr_alt_into(
+        &self,
+        gpu: Option<&crate::corr::GpuCorr<'_>>,
+        fmaps: &FeatureMaps<'_>,
+        edges: &[CorrEdge],
+        coords: &[f32],
+        out: &mut [f32],
+    ) -> Result<(), SlamError> {
+        let Some(gpu) = gpu else {
+            return Ok(self.corr.lookup_alt_into(fmaps, edges, coords, out)?);
+        };
+        use crate::corr::CorrBackend as _;
+        let values = gpu.lookup_alt(fmaps, edges, coords)?;
+        if values.len() != out.len() {
+            return Err(SlamError::Corr(crate::corr::CorrError::Shape {
+                what: "gpu alt lookup output",
+                expected: out.len().to_string(),
+                got: values.len().to_string(),
+            }));
+        }
+        out.copy_from_slice(&values);
+        Ok(())
     }
 
     /// Why the run stopped early, if it did.
@@ -701,16 +801,18 @@ impl Slam {
     }
 
     /// Keyframe `r`'s inverse depths at its known cells (measured or BA-estimated, never the
-    /// filled-in guesses) reprojected into a frame at `pose` (nearest cell, nearest point
-    /// wins); the mask says which cells received one.
+    /// filled-in guesses; with a depth map, only the cells it covers, as BA refined them)
+    /// reprojected into a frame at `pose` (nearest cell, nearest point wins); the mask says
+    /// which cells received one.
     fn carried_disp(&self, r: usize, pose: Se3) -> (Vec<f64>, Vec<bool>) {
         let mut disp = vec![0.0f64; self.gw * self.gh];
         let kf = &self.keyframes[r];
+        let covered = |k: usize| kf.data.sensor_disp.as_ref().is_none_or(|s| s[k] > 0.0);
         let j_from_i = pose * kf.cam_from_world.inverse();
         for y in 0..self.gh {
             for x in 0..self.gw {
                 let k = y * self.gw + x;
-                if !kf.known[k] || kf.disp[k] <= 0.0 {
+                if !kf.known[k] || !covered(k) || kf.disp[k] <= 0.0 {
                     continue;
                 }
                 let p = self
@@ -885,6 +987,8 @@ impl Slam {
             iterations: self.tuning.track_ba_iters,
             ..self.ba_config()
         };
+        let gpu_ctx = self.gpu.clone();
+        let gpu_corr = self.gpu_corr(gpu_ctx.as_deref())?;
         for _ in 0..self.tuning.track_iters {
             let (c0, c1) = coords.split_at_mut(hw * 2);
             let (v0, v1) = valid.split_at_mut(hw);
@@ -892,8 +996,7 @@ impl Slam {
             if stereo && let Some(rig) = self.rig {
                 self.reproject(r, &(rig * pose), c1, v1);
             }
-            self.corr
-                .lookup_alt_into(&fmaps, &corr_edges, &coords, &mut corr)?;
+            self.corr_alt_into(gpu_corr.as_ref(), &fmaps, &corr_edges, &coords, &mut corr)?;
             let kf_luma = &self.keyframes[r].data.luma;
             let mut images = vec![EdgeImages {
                 source: kf_luma,
@@ -957,7 +1060,7 @@ impl Slam {
                 sensor: None,
                 right_from_left: self.rig,
             };
-            let report = ba::solve(&mut problem, &ba_config)?;
+            let report = self.solve_ba(&mut problem, &ba_config)?;
             if !report.status.is_ok() {
                 ok = false;
                 break;
@@ -1149,6 +1252,8 @@ impl Slam {
             None
         };
         let ba_config = self.ba_config();
+        let gpu_ctx = self.gpu.clone();
+        let gpu_corr = self.gpu_corr(gpu_ctx.as_deref())?;
         for _ in 0..rounds {
             for (e, edge) in edges.iter().enumerate() {
                 let target_pose = match edge.target_camera {
@@ -1164,8 +1269,7 @@ impl Slam {
                 );
                 self.reproject(start + edge.source, &target_pose, cs, vs);
             }
-            self.corr
-                .lookup_alt_into(&fmaps, &corr_edges, &coords, &mut corr)?;
+            self.corr_alt_into(gpu_corr.as_ref(), &fmaps, &corr_edges, &coords, &mut corr)?;
             let images: Vec<EdgeImages> = edges
                 .iter()
                 .map(|e| EdgeImages {
@@ -1233,7 +1337,7 @@ impl Slam {
                 sensor: sensor.clone(),
                 right_from_left: self.rig,
             };
-            let report = ba::solve(&mut problem, &ba_config)?;
+            let report = self.solve_ba(&mut problem, &ba_config)?;
             if !report.status.is_ok() {
                 tracing::warn!(status = ?report.status, "window BA failed; keeping the last estimate");
             }
@@ -1243,14 +1347,17 @@ impl Slam {
                 kf.disp
                     .copy_from_slice(&problem.disps[a * hw..(a + 1) * hw]);
             }
-            // Depths are now estimated by BA wherever an edge saw them.
-            if !self.has_depth_term() {
-                for a in 0..m {
-                    self.keyframes[start + a]
-                        .known
-                        .iter_mut()
-                        .for_each(|k| *k = true);
-                }
+            // Depths are now estimated by BA wherever an edge saw them, so every cell takes
+            // part in tracking from now on: in RGB-D mode too, where the cells without a
+            // sensor value (holes, and the depth edges `grid_disp` leaves out) carry much of
+            // the texture (TUM fr1/rpy rgbd: 41.6 mm with them left out, 23.8 mm with them
+            // in). Prior mode's robust scale fit still reads only the cells its depth map
+            // covered ([`Self::carried_disp`]).
+            for a in 0..m {
+                self.keyframes[start + a]
+                    .known
+                    .iter_mut()
+                    .for_each(|k| *k = true);
             }
         }
         Ok(())
@@ -1335,7 +1442,11 @@ impl Slam {
         let n = self.keyframes.len();
         let first_active = self.keyframes.iter().take_while(|k| k.frozen).count();
         if n - first_active >= 2 && self.tuning.backend_iters > 0 {
-            let proximity = self.proximity_pairs(first_active, n)?;
+            let proximity = if self.config.backend.proximity {
+                self.proximity_pairs(first_active, n)?
+            } else {
+                Vec::new()
+            };
             tracing::debug!(edges = proximity.len(), "backend proximity edges");
             self.backend_proximity_edges = proximity.len();
             self.window_ba_with(

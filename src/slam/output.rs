@@ -66,9 +66,9 @@ pub struct RunSummary {
     pub peak_rss_bytes: Option<u64>,
     /// Bytes the keyframe store held at the end ([`super::Slam::memory_bytes`]).
     pub keyframe_memory_bytes: usize,
-    /// Compute backend.
+    /// Compute backend in use: `wgpu` or `cpu` ([`super::Slam::backend_name`]).
     pub backend: String,
-    /// GPU adapter, when one is used.
+    /// GPU adapter name, when the GPU backend is used.
     pub adapter: Option<String>,
     /// Points written to points.ply.
     pub points: usize,
@@ -97,9 +97,15 @@ pub struct RunOptions {
     pub config: SlamConfig,
     /// Output folder (created).
     pub out: std::path::PathBuf,
-    /// Backend name for the summary.
+    /// The compute backend asked for: `auto`, `gpu` (alias `wgpu`) or `cpu`
+    /// ([`crate::gpu::BackendRequest`]). `auto` takes a hardware GPU when one works, and the
+    /// CPU otherwise (also when the only adapter is a software one such as lavapipe, which is
+    /// slower than the CPU backend; see [`resolve_run_backend`]); `gpu` takes any working
+    /// adapter, software ones included, and is an error without one. `summary.json` reports
+    /// what was used.
     pub backend: String,
-    /// Adapter for the summary.
+    /// The GPU adapter to pick: the first whose name contains this text (`None`: env
+    /// `DENSA_ADAPTER`, else wgpu's default).
     pub adapter: Option<String>,
     /// The depth prior's models (`--depth-model`, `--metric-model`); required by prior mode,
     /// configured by `config.prior`.
@@ -132,6 +138,46 @@ fn write_err(path: &Path, e: impl std::fmt::Display) -> RunError {
     }
 }
 
+/// The GPU context a run uses, from [`RunOptions::backend`] and [`RunOptions::adapter`]:
+/// `None` for the CPU backend. `auto` declines software adapters
+/// ([`wgpu::DeviceType::Cpu`], e.g. lavapipe): they run the same kernels several times slower
+/// than the CPU backend. The reason for a CPU fallback is logged.
+pub fn resolve_run_backend(
+    backend: &str,
+    adapter: Option<&str>,
+) -> Result<Option<std::sync::Arc<crate::gpu::GpuContext>>, SlamError> {
+    use crate::gpu::{BackendRequest, GpuContext, GpuOptions};
+    let request: BackendRequest = backend.parse().map_err(|e| {
+        SlamError::Input(format!(
+            "backend: {e} (RunOptions::backend / --backend: expected auto, gpu or cpu)"
+        ))
+    })?;
+    let options = GpuOptions {
+        adapter: adapter.map(str::to_string),
+        ..GpuOptions::default()
+    };
+    let ctx = match request {
+        BackendRequest::Cpu => return Ok(None),
+        BackendRequest::Gpu => GpuContext::new(&options)?,
+        BackendRequest::Auto => match GpuContext::new(&options) {
+            Ok(ctx) if ctx.info.device_type == wgpu::DeviceType::Cpu => {
+                tracing::info!(
+                    adapter = %ctx.info.name,
+                    "backend auto: the adapter found is a software one, slower than the CPU backend; using the CPU (--backend gpu uses it)"
+                );
+                return Ok(None);
+            }
+            Ok(ctx) => ctx,
+            Err(e) => {
+                tracing::info!(reason = %e, "backend auto: no usable GPU; using the CPU backend");
+                return Ok(None);
+            }
+        },
+    };
+    tracing::info!(adapter = %ctx.info.name, "SLAM on the GPU backend");
+    Ok(Some(std::sync::Arc::new(ctx)))
+}
+
 /// Runs the system over every frame of `dataset`, calling `progress(i)` after each, and
 /// writes the outputs. A frame that fails ends the run early with partial outputs.
 pub fn run_dataset(
@@ -162,6 +208,12 @@ pub fn run_dataset(
             rig,
         )?,
     };
+    slam.set_gpu(resolve_run_backend(
+        &options.backend,
+        options.adapter.as_deref(),
+    )?);
+    let backend = slam.backend_name().to_string();
+    let adapter = slam.gpu().map(|ctx| ctx.info.name.clone());
     let mut stop_reason = None;
     let mut input_s = 0.0;
     for i in 0..dataset.len() {
@@ -228,8 +280,8 @@ pub fn run_dataset(
         input_s,
         peak_rss_bytes: peak_rss_bytes(),
         keyframe_memory_bytes: result.memory_bytes,
-        backend: options.backend.clone(),
-        adapter: options.adapter.clone(),
+        backend,
+        adapter,
         points: result.points.points.len(),
         ate_rmse_m: accuracy.as_ref().map(|a| a.ate_rmse_m),
         accuracy,
@@ -288,6 +340,14 @@ impl RunSummary {
             self.stages.tracking,
             self.stages.frontend,
             self.stages.backend
+        );
+        s += &format!(
+            "backend {}{}\n",
+            self.backend,
+            self.adapter
+                .as_ref()
+                .map(|a| format!(" ({a})"))
+                .unwrap_or_default()
         );
         if let Some(a) = &self.accuracy {
             s += &format!(
