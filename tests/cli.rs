@@ -185,7 +185,13 @@ fn eval_into_a_closed_pipe_exits_quietly() {
     let mut text = String::new();
     for k in 0..200 {
         let a = k as f64 * 0.05;
-        text.push_str(&format!("{} {} {} {} 0 0 0 1\n", k as f64 * 0.1, a.cos(), a.sin(), 0.1 * a));
+        text.push_str(&format!(
+            "{} {} {} {} 0 0 0 1\n",
+            k as f64 * 0.1,
+            a.cos(),
+            a.sin(),
+            0.1 * a
+        ));
     }
     std::fs::write(&traj, text).unwrap();
     let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_densa"))
@@ -199,5 +205,9 @@ fn eval_into_a_closed_pipe_exits_quietly() {
     let out = child.wait_with_output().unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!stderr.contains("panicked"), "stderr: {stderr}");
-    assert!(out.status.success(), "status {:?}, stderr: {stderr}", out.status);
+    assert!(
+        out.status.success(),
+        "status {:?}, stderr: {stderr}",
+        out.status
+    );
 }

@@ -21,7 +21,6 @@ fn fixture_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/net")
 }
 
-
 /// One reference tensor from `reference.json` (raw little-endian values).
 struct Ref {
     shape: Vec<usize>,

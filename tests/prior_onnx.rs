@@ -22,7 +22,6 @@ fn fixture(name: &str) -> PathBuf {
         .join(name)
 }
 
-
 fn frame_from_u8(bytes: &[u8], w: u32, h: u32) -> Frame {
     Frame {
         index: 0,

@@ -54,7 +54,10 @@ fn preludes_validate_on_their_own() {
         // Workgroup scratch (the reduction preludes) is allowed; resource bindings are not.
         assert!(
             module.entry_points.is_empty()
-                && module.global_variables.iter().all(|(_, v)| v.binding.is_none()),
+                && module
+                    .global_variables
+                    .iter()
+                    .all(|(_, v)| v.binding.is_none()),
             "{}: preludes must be include-only (no entry points or bindings)",
             prelude.file_name()
         );

@@ -838,13 +838,7 @@ impl Slam {
     /// Stereo: the keyframe's own rectified pair gives starting depths
     /// ([`stereo_init`]): every matched cell of the first keyframe, the cells not carried over
     /// for later ones.
-    fn stereo_start(
-        &self,
-        data: &FrameData,
-        disp: &mut [f64],
-        known: &mut [bool],
-        first: bool,
-    ) {
+    fn stereo_start(&self, data: &FrameData, disp: &mut [f64], known: &mut [bool], first: bool) {
         let (Some(rig), Some((_, right))) = (self.rig, data.right.as_ref()) else {
             return;
         };
@@ -1412,11 +1406,7 @@ impl Slam {
     /// distance below `backend.thresh_px`, with non-maximum suppression `backend.nms` and at
     /// most `backend.max_factors_per_keyframe` edges per keyframe in all. Both directions of
     /// each accepted pair are returned; the temporal neighbours are left to the caller.
-    fn proximity_pairs(
-        &self,
-        start: usize,
-        end: usize,
-    ) -> Result<Vec<(usize, usize)>, SlamError> {
+    fn proximity_pairs(&self, start: usize, end: usize) -> Result<Vec<(usize, usize)>, SlamError> {
         let b = &self.config.backend;
         let mut graph: crate::graph::FactorGraph<()> = crate::graph::FactorGraph::new();
         graph.add_neighborhood_factors(start, end, b.radius);

@@ -117,8 +117,7 @@ pub fn stereo_disp(
     let mut scores = Vec::with_capacity(max_d + 1);
     for y in 0..h {
         for x in 0..w {
-            let Some((best, score, sub)) = search(left, right, x, y, max_d, -1, &mut scores)
-            else {
+            let Some((best, score, sub)) = search(left, right, x, y, max_d, -1, &mut scores) else {
                 continue;
             };
             if score < config.min_score {
