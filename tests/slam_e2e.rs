@@ -237,9 +237,7 @@ fn prior_mode_needs_a_depth_model() {
         adapter: None,
         prior: None,
     };
-    let err = run_dataset(&ds, &options, |_| {})
-        .err()
-        .expect("no depth model");
+    let err = run_dataset(&ds, &options, |_| {}).expect_err("no depth model");
     assert!(err.to_string().contains("--depth-model"), "{err}");
 }
 

@@ -189,6 +189,37 @@ pub fn rpe_rotation_deg(
     ErrorStats::from_errors(&errors, "RPE")
 }
 
+/// Per-pose rotation angles (degrees) after the rotation-only alignment fitted to the
+/// orientations: `R* = argmin_R Σ_k ‖R_ref,k − R · R_est,k‖_F`, the chordal mean of
+/// `R_ref,k R_est,kᵀ` (computed as the normalised, sign-consistent sum of their
+/// quaternions, which is the chordal L2 mean for the quaternion metric), then
+/// `angle(R_ref,kᵀ R* R_est,k)`.
+pub fn orientation_aligned_rotation_errors_deg(reference: &[Se3], estimate: &[Se3]) -> Vec<f64> {
+    let offsets: Vec<glam::DQuat> = reference
+        .iter()
+        .zip(estimate)
+        .map(|(r, e)| (r.rotation * e.rotation.inverse()).quat())
+        .collect();
+    let Some(first) = offsets.first().copied() else {
+        return Vec::new();
+    };
+    let mut sum = glam::DQuat::from_xyzw(0.0, 0.0, 0.0, 0.0);
+    for q in &offsets {
+        let q = if q.dot(first) < 0.0 { -*q } else { *q };
+        sum += q;
+    }
+    let mean = crate::geometry::So3::from_quat(if sum.length() > 0.0 { sum } else { first });
+    reference
+        .iter()
+        .zip(estimate)
+        .map(|(r, e)| {
+            (r.rotation.inverse() * mean * e.rotation)
+                .angle()
+                .to_degrees()
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -215,35 +246,4 @@ mod tests {
         assert_eq!(rpe_pairs(7, 3), vec![(0, 3), (3, 6)]);
         assert!(rpe_pairs(2, 2).is_empty());
     }
-}
-
-/// Per-pose rotation angles (degrees) after the rotation-only alignment fitted to the
-/// orientations: `R* = argmin_R Σ_k ‖R_ref,k − R · R_est,k‖_F`, the chordal mean of
-/// `R_ref,k R_est,kᵀ` (computed as the normalised, sign-consistent sum of their
-/// quaternions, which is the chordal L2 mean for the quaternion metric), then
-/// `angle(R_ref,kᵀ R* R_est,k)`.
-pub fn orientation_aligned_rotation_errors_deg(reference: &[Se3], estimate: &[Se3]) -> Vec<f64> {
-    let offsets: Vec<glam::DQuat> = reference
-        .iter()
-        .zip(estimate)
-        .map(|(r, e)| (r.rotation * e.rotation.inverse()).quat())
-        .collect();
-    let Some(first) = offsets.first().copied() else {
-        return Vec::new();
-    };
-    let mut sum = glam::DQuat::from_xyzw(0.0, 0.0, 0.0, 0.0);
-    for q in &offsets {
-        let q = if q.dot(first) < 0.0 { -*q } else { *q };
-        sum = sum + q;
-    }
-    let mean = crate::geometry::So3::from_quat(if sum.length() > 0.0 { sum } else { first });
-    reference
-        .iter()
-        .zip(estimate)
-        .map(|(r, e)| {
-            (r.rotation.inverse() * mean * e.rotation)
-                .angle()
-                .to_degrees()
-        })
-        .collect()
 }

@@ -97,12 +97,16 @@ impl ClassicalConfig {
             expected,
             value: v.to_string(),
         };
+        // Negated comparisons on purpose: NaN settings are rejected too.
+        #[allow(clippy::neg_cmp_op_on_partial_ord)]
         if !(self.peak_cos_lo < self.peak_cos_hi) {
             return Err(bad("peak_cos_lo", "< peak_cos_hi", self.peak_cos_lo));
         }
+        #[allow(clippy::neg_cmp_op_on_partial_ord)]
         if !(self.ncc_lo < self.ncc_hi) {
             return Err(bad("ncc_lo", "< ncc_hi", self.ncc_lo));
         }
+        #[allow(clippy::neg_cmp_op_on_partial_ord)]
         if !(self.max_refine_cells > 0.0) {
             return Err(bad("max_refine_cells", "> 0", self.max_refine_cells));
         }
