@@ -805,14 +805,24 @@ impl Slam {
     /// reprojected into a frame at `pose` (nearest cell, nearest point wins); the mask says
     /// which cells received one.
     fn carried_disp(&self, r: usize, pose: Se3) -> (Vec<f64>, Vec<bool>) {
-        let mut disp = vec![0.0f64; self.gw * self.gh];
         let kf = &self.keyframes[r];
         let covered = |k: usize| kf.data.sensor_disp.as_ref().is_none_or(|s| s[k] > 0.0);
+        let disp = self.splat_disp(r, pose, |k| kf.known[k] && covered(k) && kf.disp[k] > 0.0);
+        let known = disp.iter().map(|d| *d > 0.0).collect();
+        (disp, known)
+    }
+
+    /// Forward-splats keyframe `r`'s inverse depths at the cells `take(k)` selects into a
+    /// camera at `pose`: each lands on its nearest cell, the nearest point wins, and cells
+    /// nothing lands on stay 0.
+    fn splat_disp(&self, r: usize, pose: Se3, take: impl Fn(usize) -> bool) -> Vec<f64> {
+        let mut disp = vec![0.0f64; self.gw * self.gh];
+        let kf = &self.keyframes[r];
         let j_from_i = pose * kf.cam_from_world.inverse();
         for y in 0..self.gh {
             for x in 0..self.gw {
                 let k = y * self.gw + x;
-                if !kf.known[k] || !covered(k) || kf.disp[k] <= 0.0 {
+                if !take(k) {
                     continue;
                 }
                 let p = self
@@ -831,8 +841,7 @@ impl Slam {
                 disp[c] = disp[c].max(q.w / q.z);
             }
         }
-        let known = disp.iter().map(|d| *d > 0.0).collect();
-        (disp, known)
+        disp
     }
 
     /// Stereo: the keyframe's own rectified pair gives starting depths
@@ -862,30 +871,10 @@ impl Slam {
         data: &FrameData,
         previous: Option<(usize, Se3)>,
     ) -> (Vec<f64>, Vec<bool>) {
-        let n = self.gw * self.gh;
-        let mut disp = vec![0.0f64; n];
-        if let Some((r, pose)) = previous {
-            let kf = &self.keyframes[r];
-            let j_from_i = pose * kf.cam_from_world.inverse();
-            for y in 0..self.gh {
-                for x in 0..self.gw {
-                    let d = kf.disp[y * self.gw + x];
-                    let p = self.grid_k.iproj(DVec2::new(x as f64, y as f64), d);
-                    let q = j_from_i.act_homogeneous(p);
-                    if q.z <= 0.0 {
-                        continue;
-                    }
-                    let uv = self.grid_k.proj(q.truncate(), None);
-                    let (u, v) = (uv.x.round(), uv.y.round());
-                    if u < 0.0 || v < 0.0 || u >= self.gw as f64 || v >= self.gh as f64 {
-                        continue;
-                    }
-                    let k = v as usize * self.gw + u as usize;
-                    let dj = q.w / q.z;
-                    disp[k] = disp[k].max(dj);
-                }
-            }
-        }
+        let mut disp = match previous {
+            Some((r, pose)) => self.splat_disp(r, pose, |_| true),
+            None => vec![0.0f64; self.gw * self.gh],
+        };
         let mut known: Vec<bool> = disp.iter().map(|d| *d > 0.0).collect();
         let filled: Vec<f64> = disp.iter().copied().filter(|d| *d > 0.0).collect();
         let median = if filled.is_empty() {
