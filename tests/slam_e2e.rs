@@ -20,27 +20,19 @@ fn sim_run_with(
     frames: usize,
     tweak: impl FnOnce(&mut SlamConfig),
 ) -> (densa::slam::output::RunSummary, tempfile::TempDir) {
-    let scene = SimScene::new(&SimConfig {
-        width: 160,
-        height: 120,
-        frames,
-        supersample: false,
-        ..SimConfig::default()
-    })
-    .unwrap();
-    let dataset = SimDataset::new(scene, mode == SlamMode::Stereo);
-    let mut config = SlamConfig::default();
-    config.input.resize = InputResize::None;
+    let dataset = common::sim_dataset(
+        SimConfig {
+            width: 160,
+            height: 120,
+            frames,
+            ..SimConfig::default()
+        },
+        mode == SlamMode::Stereo,
+    );
+    let mut config = common::sim_slam_config();
     tweak(&mut config);
     let dir = tempfile::tempdir().unwrap();
-    let options = RunOptions {
-        mode,
-        config,
-        out: dir.path().to_path_buf(),
-        backend: "cpu".into(),
-        adapter: None,
-        prior: None,
-    };
+    let options = common::run_options(mode, config, dir.path(), "cpu");
     let (summary, _) = run_dataset(&dataset, &options, |_| {}).unwrap();
     (summary, dir)
 }
@@ -301,29 +293,21 @@ fn tum_rgbd_short_window() {
 #[test]
 fn keyframe_memory_is_bounded_on_a_longer_sequence() {
     let run = |frames: usize| {
-        let scene = SimScene::new(&SimConfig {
-            width: 128,
-            height: 96,
-            frames,
-            supersample: false,
-            ..SimConfig::default()
-        })
-        .unwrap();
-        let ds = SimDataset::new(scene, false);
-        let mut config = SlamConfig::default();
-        config.input.resize = InputResize::None;
+        let ds = common::sim_dataset(
+            SimConfig {
+                width: 128,
+                height: 96,
+                frames,
+                ..SimConfig::default()
+            },
+            false,
+        );
+        let mut config = common::sim_slam_config();
         config.video.buffer = 3;
         config.filter.thresh_px = 0.6;
         config.system.backend_iters = 0;
         let dir = tempfile::tempdir().unwrap();
-        let options = RunOptions {
-            mode: SlamMode::Rgbd,
-            config,
-            out: dir.path().to_path_buf(),
-            backend: "cpu".into(),
-            adapter: None,
-            prior: None,
-        };
+        let options = common::run_options(SlamMode::Rgbd, config, dir.path(), "cpu");
         run_dataset(&ds, &options, |_| {}).unwrap().0
     };
     let short = run(60);

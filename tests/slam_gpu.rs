@@ -7,10 +7,11 @@
 //! `VK_DRIVER_FILES=/usr/share/vulkan/icd.d/lvp_icd.x86_64.json DENSA_REQUIRE_GPU=1
 //! cargo test --test slam_gpu`.
 
-use densa::config::{InputResize, SlamConfig};
-use densa::sim::{SimConfig, SimDataset, SimScene};
+mod common;
+
+use densa::sim::SimConfig;
 use densa::slam::SlamMode;
-use densa::slam::output::{RunOptions, RunSummary, resolve_run_backend, run_dataset};
+use densa::slam::output::{RunSummary, resolve_run_backend, run_dataset};
 
 /// Frames of the short run (lavapipe runs the correlation lookups about 25x slower than the
 /// CPU backend, so the run stays short).
@@ -32,27 +33,23 @@ const POSE_TOL_M: f64 = 1e-4;
 const ATE_MAX_M: f64 = 0.01;
 
 fn sim_rgbd(backend: &str) -> (RunSummary, densa::Trajectory) {
-    let scene = SimScene::new(&SimConfig {
-        width: 160,
-        height: 120,
-        frames: FRAMES,
-        fps: FPS,
-        supersample: false,
-        ..SimConfig::default()
-    })
-    .unwrap();
-    let dataset = SimDataset::new(scene, false);
-    let mut config = SlamConfig::default();
-    config.input.resize = InputResize::None;
+    let dataset = common::sim_dataset(
+        SimConfig {
+            width: 160,
+            height: 120,
+            frames: FRAMES,
+            fps: FPS,
+            ..SimConfig::default()
+        },
+        false,
+    );
     let dir = tempfile::tempdir().unwrap();
-    let options = RunOptions {
-        mode: SlamMode::Rgbd,
-        config,
-        out: dir.path().to_path_buf(),
-        backend: backend.into(),
-        adapter: None,
-        prior: None,
-    };
+    let options = common::run_options(
+        SlamMode::Rgbd,
+        common::sim_slam_config(),
+        dir.path(),
+        backend,
+    );
     let (summary, _) = run_dataset(&dataset, &options, |_| {}).unwrap();
     let traj = densa::Trajectory::read_tum(&dir.path().join("trajectory.tum")).unwrap();
     let json: serde_json::Value =

@@ -130,3 +130,39 @@ pub fn ort_available() -> bool {
         }
     }
 }
+
+/// A synthetic sequence for end-to-end tests: `base` (size, frames, fps …) rendered without
+/// supersampling, with right images when `stereo`.
+pub fn sim_dataset(base: densa::sim::SimConfig, stereo: bool) -> densa::sim::SimDataset {
+    let scene = densa::sim::SimScene::new(&densa::sim::SimConfig {
+        supersample: false,
+        ..base
+    })
+    .unwrap();
+    densa::sim::SimDataset::new(scene, stereo)
+}
+
+/// The default system configuration without the input resize (sim frames are used as they
+/// are).
+pub fn sim_slam_config() -> densa::config::SlamConfig {
+    let mut config = densa::config::SlamConfig::default();
+    config.input.resize = densa::config::InputResize::None;
+    config
+}
+
+/// Run options for `mode` on `backend` (`cpu`, `gpu`, `auto`) writing into `out`, no prior.
+pub fn run_options(
+    mode: densa::slam::SlamMode,
+    config: densa::config::SlamConfig,
+    out: &std::path::Path,
+    backend: &str,
+) -> densa::slam::output::RunOptions {
+    densa::slam::output::RunOptions {
+        mode,
+        config,
+        out: out.to_path_buf(),
+        backend: backend.into(),
+        adapter: None,
+        prior: None,
+    }
+}
