@@ -457,7 +457,8 @@ pub struct BaSettings {
     /// uses `alpha = 0.05` (`droid_kernels.cu`) with its learned weights; with the weight-free
     /// operator densa measured [`DENSA_RGBD_ALPHA`] to be far better (sim 320x240, 100
     /// frames: ATE 32.7 mm at 0.05, 7.0 mm at 1, 3.0 mm at 10, 2.0 mm at 100; TUM fr1/rpy
-    /// 120 frames: 69.8 mm at 0.05, 41.6 mm at 10).
+    /// 120 frames, stride 1, with every BA-estimated cell tracked: 45.6 mm at 1, 25.9 mm at 3,
+    /// 23.8 mm at 10).
     pub alpha_depth: f64,
     /// Points closer than this are invalid (`droid_kernels.cu`: `MIN_DEPTH 0.25`), in the
     /// map's units.
