@@ -94,6 +94,10 @@ struct DemoArgs {
     /// Sensor mode the SLAM run uses: mono, stereo, rgbd or prior.
     #[arg(long, default_value = "rgbd")]
     mode: String,
+    /// TOML file overlaid on the default configuration (only the keys it names change; the
+    /// input is never resized).
+    #[arg(long)]
+    config: Option<PathBuf>,
     #[command(flatten)]
     prior: PriorArgs,
     #[command(flatten)]
@@ -417,7 +421,12 @@ fn demo(a: &DemoArgs, backend: &BackendChoice, quiet: bool) -> Result<()> {
         a.out.join("points_gt.ply").display(),
         cloud.points.len()
     );
-    let mut slam_config = densa::config::SlamConfig::default();
+    let mut slam_config = match &a.config {
+        Some(path) => {
+            densa::config::SlamConfig::from_toml_file(path, densa::config::Preset::Droid)?
+        }
+        None => densa::config::SlamConfig::default(),
+    };
     slam_config.input.resize = densa::config::InputResize::None;
     let prior = a.prior.apply(mode, &mut slam_config)?;
     a.update.apply(&mut slam_config)?;

@@ -211,3 +211,30 @@ fn eval_into_a_closed_pipe_exits_quietly() {
         out.status
     );
 }
+
+#[test]
+fn demo_config_overlay_is_read_and_a_bad_key_is_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join("bad.toml");
+    std::fs::write(&bad, "[ba]\nalpha_dpth = 3.0\n").unwrap();
+    let out = densa(&[
+        "demo",
+        "--frames",
+        "4",
+        "--width",
+        "64",
+        "--height",
+        "48",
+        "-q",
+        "--config",
+        bad.to_str().unwrap(),
+        "--out",
+        dir.path().join("o").to_str().unwrap(),
+    ]);
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("bad.toml") && stderr.contains("alpha_dpth"),
+        "stderr: {stderr}"
+    );
+}
