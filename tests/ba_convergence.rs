@@ -200,12 +200,9 @@ fn stereo_converges() {
     run_case(options, BaConfig::default(), None, false, false, "stereo");
 }
 
-#[test]
-fn stereo_with_low_weight_outliers_and_huber_converges() {
-    let options = SyntheticOptions {
-        stereo: true,
-        ..SyntheticOptions::default()
-    };
+/// A case with 10 % low-weight outliers and the Huber kernel; `p99_only` checks depths at the
+/// 99th percentile instead of the maximum.
+fn outlier_case(options: SyntheticOptions, p99_only: bool, label: &str) {
     let config = BaConfig {
         huber_px: Some(OUTLIER_HUBER_PX),
         ..BaConfig::default()
@@ -215,9 +212,18 @@ fn stereo_with_low_weight_outliers_and_huber_converges() {
         config,
         Some((OUTLIER_FRACTION, OUTLIER_WEIGHT)),
         false,
-        false,
-        "stereo + outliers",
+        p99_only,
+        label,
     );
+}
+
+#[test]
+fn stereo_with_low_weight_outliers_and_huber_converges() {
+    let options = SyntheticOptions {
+        stereo: true,
+        ..SyntheticOptions::default()
+    };
+    outlier_case(options, false, "stereo + outliers");
 }
 
 #[test]
@@ -227,18 +233,7 @@ fn rgbd_with_low_weight_outliers_and_huber_converges() {
         rgbd_alpha: Some(densa::config::DENSA_RGBD_ALPHA),
         ..SyntheticOptions::default()
     };
-    let config = BaConfig {
-        huber_px: Some(OUTLIER_HUBER_PX),
-        ..BaConfig::default()
-    };
-    run_case(
-        options,
-        config,
-        Some((OUTLIER_FRACTION, OUTLIER_WEIGHT)),
-        false,
-        false,
-        "rgbd + outliers",
-    );
+    outlier_case(options, false, "rgbd + outliers");
 }
 
 #[test]
@@ -251,18 +246,7 @@ fn rgbd_with_droid_alpha_and_outliers_keeps_the_bulk() {
         rgbd_alpha: Some(densa::ba::problem::DROID_RGBD_ALPHA),
         ..SyntheticOptions::default()
     };
-    let config = BaConfig {
-        huber_px: Some(OUTLIER_HUBER_PX),
-        ..BaConfig::default()
-    };
-    run_case(
-        options,
-        config,
-        Some((OUTLIER_FRACTION, OUTLIER_WEIGHT)),
-        false,
-        true,
-        "rgbd (DROID alpha) + outliers",
-    );
+    outlier_case(options, true, "rgbd (DROID alpha) + outliers");
 }
 
 #[test]

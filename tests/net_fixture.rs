@@ -418,34 +418,25 @@ fn missing_library_child() {
 
 /// A short `sim` run with the learned operator on the tiny random-init weights.
 fn learned_sim_run(weights: &Path) -> Result<(Vec<[f64; 8]>, tempfile::TempDir), String> {
-    use densa::config::{InputResize, SlamConfig};
-    use densa::sim::{SimConfig, SimDataset, SimScene};
+    use densa::sim::SimConfig;
     use densa::slam::SlamMode;
-    use densa::slam::output::{RunOptions, run_dataset};
-    let scene = SimScene::new(&SimConfig {
-        width: 128,
-        height: 96,
-        frames: 8,
-        supersample: false,
-        ..SimConfig::default()
-    })
-    .unwrap();
-    let dataset = SimDataset::new(scene, false);
-    let mut config = SlamConfig::default();
-    config.input.resize = InputResize::None;
+    use densa::slam::output::run_dataset;
+    let dataset = common::sim_dataset(
+        SimConfig {
+            width: 128,
+            height: 96,
+            frames: 8,
+            ..SimConfig::default()
+        },
+        false,
+    );
+    let mut config = common::sim_slam_config();
     config.update.operator = densa::update::OperatorKind::Learned;
     config.update.weights = Some(weights.to_path_buf());
     // One ORT thread: results must not depend on the machine's core count.
     config.update.threads = Some(1);
     let dir = tempfile::tempdir().unwrap();
-    let options = RunOptions {
-        mode: SlamMode::Rgbd,
-        config,
-        out: dir.path().to_path_buf(),
-        backend: "cpu".into(),
-        adapter: None,
-        prior: None,
-    };
+    let options = common::run_options(SlamMode::Rgbd, config, dir.path(), "cpu");
     run_dataset(&dataset, &options, |_| {}).map_err(|e| e.to_string())?;
     let traj = densa::Trajectory::read_tum(&dir.path().join("trajectory.tum")).unwrap();
     let text = std::fs::read_to_string(dir.path().join("trajectory.tum")).unwrap();

@@ -5,7 +5,7 @@
 
 mod common;
 
-use densa::config::{InputResize, SlamConfig};
+use densa::config::SlamConfig;
 use densa::io::Dataset;
 use densa::sim::{SimConfig, SimDataset, SimScene};
 use densa::slam::SlamMode;
@@ -122,29 +122,24 @@ fn sim_run_prior(
     method: densa::prior::ScaleMethod,
     frames: usize,
 ) -> (densa::slam::output::RunSummary, tempfile::TempDir) {
-    let scene = SimScene::new(&SimConfig {
-        width: 160,
-        height: 120,
-        frames,
-        supersample: false,
-        ..SimConfig::default()
-    })
-    .unwrap();
-    let dataset = SimDataset::new(scene, false);
-    let mut config = SlamConfig::default();
-    config.input.resize = InputResize::None;
+    let dataset = common::sim_dataset(
+        SimConfig {
+            width: 160,
+            height: 120,
+            frames,
+            ..SimConfig::default()
+        },
+        false,
+    );
+    let mut config = common::sim_slam_config();
     config.prior.method = method;
     let dir = tempfile::tempdir().unwrap();
     let options = RunOptions {
-        mode: SlamMode::Prior,
-        config,
-        out: dir.path().to_path_buf(),
-        backend: "cpu".into(),
-        adapter: None,
         prior: Some(densa::prior::PriorSpec {
             depth_model: densa::prior::ModelSpec::Simulated { seed: 1 },
             metric_model: None,
         }),
+        ..common::run_options(SlamMode::Prior, config, dir.path(), "cpu")
     };
     let (summary, _) = run_dataset(&dataset, &options, |_| {}).unwrap();
     (summary, dir)
@@ -221,14 +216,7 @@ fn prior_mode_needs_a_depth_model() {
     .expect("prior mode needs a prior");
     assert!(err.to_string().contains("with_prior"), "{err}");
     let dir = tempfile::tempdir().unwrap();
-    let options = RunOptions {
-        mode: SlamMode::Prior,
-        config: SlamConfig::default(),
-        out: dir.path().to_path_buf(),
-        backend: "cpu".into(),
-        adapter: None,
-        prior: None,
-    };
+    let options = common::run_options(SlamMode::Prior, SlamConfig::default(), dir.path(), "cpu");
     let err = run_dataset(&ds, &options, |_| {}).expect_err("no depth model");
     assert!(err.to_string().contains("--depth-model"), "{err}");
 }
@@ -266,14 +254,7 @@ fn tum_rgbd_short_window() {
     )
     .unwrap();
     let out = tempfile::tempdir().unwrap();
-    let options = RunOptions {
-        mode: SlamMode::Rgbd,
-        config,
-        out: out.path().to_path_buf(),
-        backend: "cpu".into(),
-        adapter: None,
-        prior: None,
-    };
+    let options = common::run_options(SlamMode::Rgbd, config, out.path(), "cpu");
     let (s, _) = run_dataset(ds.as_ref(), &options, |_| {}).unwrap();
     println!("{}", s.to_table());
     assert_eq!(s.frames, 20);
@@ -388,29 +369,20 @@ impl Dataset for FailingDataset {
 /// covers the frames before the failure, and the summary says partial and why.
 #[test]
 fn a_failure_midway_leaves_a_partial_trajectory() {
-    let scene = SimScene::new(&SimConfig {
-        width: 160,
-        height: 120,
-        frames: 20,
-        supersample: false,
-        ..SimConfig::default()
-    })
-    .unwrap();
     let ds = FailingDataset {
-        inner: SimDataset::new(scene, false),
+        inner: common::sim_dataset(
+            SimConfig {
+                width: 160,
+                height: 120,
+                frames: 20,
+                ..SimConfig::default()
+            },
+            false,
+        ),
         fail_at: 12,
     };
-    let mut config = SlamConfig::default();
-    config.input.resize = InputResize::None;
     let dir = tempfile::tempdir().unwrap();
-    let options = RunOptions {
-        mode: SlamMode::Rgbd,
-        config,
-        out: dir.path().to_path_buf(),
-        backend: "cpu".into(),
-        adapter: None,
-        prior: None,
-    };
+    let options = common::run_options(SlamMode::Rgbd, common::sim_slam_config(), dir.path(), "cpu");
     let (summary, _) = run_dataset(&ds, &options, |_| {}).unwrap();
     assert!(summary.partial);
     let reason = summary.stop_reason.clone().unwrap();
