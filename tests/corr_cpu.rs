@@ -7,8 +7,8 @@
 
 use densa::corr::reference::{self, BackendErrors};
 use densa::corr::{
-    CorrBackend, CorrConfig, CorrError, CorrPyramid, CorrVariant, CpuCorr, Edge, FeatureMaps,
-    bytes_per_edge, choose_variant,
+    AltLevels, CorrBackend, CorrConfig, CorrError, CorrPyramid, CorrVariant, CpuCorr, Edge,
+    FeatureMaps, bytes_per_edge, choose_variant, peak_is_interior, window_peak,
 };
 
 /// f32 vs f64 tolerance (mixed relative/absolute, see the module docs).
@@ -255,6 +255,67 @@ fn vjp_matches_central_differences_of_a_scalar_loss() {
             );
         }
     }
+}
+
+#[test]
+fn lazy_levels_stop_at_the_first_interior_peak() {
+    let (h, w, d) = (13, 11, 12);
+    let config = CorrConfig::default();
+    let (wl, c) = (config.window_len(), config.channels());
+    let feats = reference::random_features(7, 3, h, w, d);
+    let fmaps = FeatureMaps::new(&feats, 3, h, w, d).unwrap();
+    let coords = reference::stress_coords(8, 3, h, w);
+    let cpu = CpuCorr::new(config).unwrap();
+    let mut all = vec![0.0f32; edges().len() * h * w * c];
+    let mut lazy = vec![1.0f32; all.len()];
+    cpu.lookup_alt_levels_into(&fmaps, &edges(), &coords, AltLevels::All, &mut all)
+        .unwrap();
+    cpu.lookup_alt_levels_into(
+        &fmaps,
+        &edges(),
+        &coords,
+        AltLevels::UntilInteriorPeak,
+        &mut lazy,
+    )
+    .unwrap();
+    assert_eq!(all, cpu.lookup_alt(&fmaps, &edges(), &coords).unwrap());
+    let mut stopped = [0usize; 4];
+    for (a, z) in all.chunks_exact(c).zip(lazy.chunks_exact(c)) {
+        // The first level with an interior maximum, in the full output.
+        let stop = (0..config.levels)
+            .find(|&k| peak_is_interior(window_peak(&a[k * wl..(k + 1) * wl]).0, config.radius))
+            .unwrap_or(config.levels - 1);
+        stopped[stop] += 1;
+        assert_eq!(
+            a[..(stop + 1) * wl],
+            z[..(stop + 1) * wl],
+            "levels up to {stop}"
+        );
+        assert!(
+            z[(stop + 1) * wl..].iter().all(|v| *v == 0.0),
+            "levels after {stop}"
+        );
+    }
+    // The case mix is exercised: pixels stop at the finest level and at coarser ones.
+    assert!(
+        stopped[0] > 0 && stopped[1..].iter().sum::<usize>() > 0,
+        "{stopped:?}"
+    );
+}
+
+#[test]
+fn window_peak_and_interior_test() {
+    let r = 1;
+    // 3x3 window, channel (ox + 1)·3 + (oy + 1); the centre is channel 4.
+    let mut win = [0.0f32; 9];
+    win[4] = 2.0;
+    win[7] = 2.0; // a tie: the first wins
+    assert_eq!(window_peak(&win), (4, 2.0));
+    assert!(peak_is_interior(4, r));
+    for k in [0, 1, 2, 3, 5, 6, 7, 8] {
+        assert!(!peak_is_interior(k, r), "{k}");
+    }
+    assert!(peak_is_interior(2 * 7 + 3, 3) && !peak_is_interior(6, 3));
 }
 
 #[test]

@@ -24,8 +24,8 @@
 //! splits over output blocks, not over D).
 
 use super::{
-    CorrBackend, CorrConfig, CorrError, CorrLevel, CorrPyramid, Edge, FAR_COORD_PX, FeatureMaps,
-    MAX_LEVELS, MAX_RADIUS, check_coords, level_shape,
+    AltLevels, CorrBackend, CorrConfig, CorrError, CorrLevel, CorrPyramid, Edge, FAR_COORD_PX,
+    FeatureMaps, MAX_LEVELS, MAX_RADIUS, check_coords, level_shape, peak_is_interior, window_peak,
 };
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
@@ -212,6 +212,19 @@ impl CpuCorr {
         coords: &[f32],
         out: &mut [f32],
     ) -> Result<(), CorrError> {
+        self.lookup_alt_levels_into(fmaps, edges, coords, AltLevels::All, out)
+    }
+
+    /// [`Self::lookup_alt_into`] computing, per pixel, only the levels `levels` asks for (the
+    /// other windows are 0).
+    pub fn lookup_alt_levels_into(
+        &self,
+        fmaps: &FeatureMaps<'_>,
+        edges: &[Edge],
+        coords: &[f32],
+        levels: AltLevels,
+        out: &mut [f32],
+    ) -> Result<(), CorrError> {
         fmaps.check_edges(edges)?;
         let (h, w, d) = (fmaps.h(), fmaps.w(), fmaps.d());
         let hw = h * w;
@@ -227,37 +240,18 @@ impl CpuCorr {
         }
         let scale = fmaps.scale();
         let config = self.config;
-        let wl = config.window_len();
-        let g = config.window_side() + 1;
+        let job = AltJob {
+            fmaps,
+            edges,
+            coords,
+            pooled: &pooled,
+            config,
+            levels,
+            scale,
+        };
         out.par_chunks_mut(c * ALT_PIXELS_PER_TASK)
             .enumerate()
-            .for_each(|(task, chunk)| {
-                let mut grid = [0.0f32; MAX_GRID];
-                for (n, out_px) in chunk.chunks_exact_mut(c).enumerate() {
-                    let global = task * ALT_PIXELS_PER_TASK + n;
-                    let (e, p) = (global / hw, global % hw);
-                    let edge = edges[e];
-                    let fi = &fmaps.frame(edge.i)[p * d..(p + 1) * d];
-                    let Some(levels) = pooled[edge.j].as_ref() else {
-                        out_px.fill(0.0);
-                        continue;
-                    };
-                    let (x, y) = (coords[2 * global], coords[2 * global + 1]);
-                    for (k, fj) in levels.iter().enumerate() {
-                        let (h2, w2) = level_shape(h, w, k);
-                        let win = &mut out_px[k * wl..(k + 1) * wl];
-                        let Some(pl) = Placement::new(&config, k, x, y, h2, w2) else {
-                            win.fill(0.0);
-                            continue;
-                        };
-                        let grid = &mut grid[..g * g];
-                        gather_with(grid, pl.bx, pl.by, h2, w2, config.radius, |cell| {
-                            dot(fi, &fj[cell * d..(cell + 1) * d]) * scale
-                        });
-                        interpolate(&config, &pl, grid, 0, g, win, None);
-                    }
-                }
-            });
+            .for_each(|(task, chunk)| alt_task(&job, task * ALT_PIXELS_PER_TASK, chunk));
         Ok(())
     }
 
@@ -508,8 +502,141 @@ pub fn pool_fmap(fmap: &[f32], h: usize, w: usize, d: usize, levels: usize) -> V
     out
 }
 
+/// The shared inputs of one on-the-fly lookup ([`CpuCorr::lookup_alt_levels_into`]).
+struct AltJob<'a> {
+    fmaps: &'a FeatureMaps<'a>,
+    edges: &'a [Edge],
+    coords: &'a [f32],
+    /// Per frame, its `2^k`-pooled maps when it is some edge's target.
+    pooled: &'a [Option<Vec<Vec<f32>>>],
+    config: CorrConfig,
+    levels: AltLevels,
+    scale: f32,
+}
+
+/// The on-the-fly windows of the pixels `first..` that `chunk` `[n, C]` holds (global pixel
+/// index over edges × pixels). Compiled for AVX2+FMA too and picked at run time.
+#[multiversion::multiversion(targets("x86_64+avx2+fma"))]
+fn alt_task(job: &AltJob<'_>, first: usize, chunk: &mut [f32]) {
+    let (h, w, d) = (job.fmaps.h(), job.fmaps.w(), job.fmaps.d());
+    let hw = h * w;
+    let config = job.config;
+    let c = config.channels();
+    let wl = config.window_len();
+    let g = config.window_side() + 1;
+    let mut grid = [0.0f32; MAX_GRID];
+    for (n, out_px) in chunk.chunks_exact_mut(c).enumerate() {
+        let global = first + n;
+        let (e, p) = (global / hw, global % hw);
+        let edge = job.edges[e];
+        let fi = &job.fmaps.frame(edge.i)[p * d..(p + 1) * d];
+        let Some(pyr) = job.pooled[edge.j].as_ref() else {
+            out_px.fill(0.0);
+            continue;
+        };
+        let (x, y) = (job.coords[2 * global], job.coords[2 * global + 1]);
+        let mut done = false;
+        for (k, fj) in pyr.iter().enumerate() {
+            let win = &mut out_px[k * wl..(k + 1) * wl];
+            if done {
+                win.fill(0.0);
+                continue;
+            }
+            let (h2, w2) = level_shape(h, w, k);
+            match Placement::new(&config, k, x, y, h2, w2) {
+                None => win.fill(0.0),
+                Some(pl) => {
+                    let grid = &mut grid[..g * g];
+                    gather_dots(grid, pl.bx, pl.by, h2, w2, fi, fj, job.scale);
+                    interpolate(&config, &pl, grid, 0, g, win, None);
+                }
+            }
+            done = job.levels == AltLevels::UntilInteriorPeak
+                && peak_is_interior(window_peak(win).0, config.radius);
+        }
+    }
+}
+
+/// Cells correlated together by [`dots_run`]: their accumulators are independent, so the
+/// additions of one cell do not wait on each other, and each `a` chunk is loaded once.
+const DOT_CELLS: usize = 8;
+
+/// The on-the-fly gather grid (`g x g`, `g = sqrt(grid.len())`, row-major, y rows) with top-left
+/// cell `(bx, by)`: `scale · <fi, fj(cell)>` for cells inside the `h2 x w2` map `fj`
+/// (`[h2·w2, D]`), 0 outside. Each grid row is one contiguous run of cells of `fj`.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn gather_dots(
+    grid: &mut [f32],
+    bx: i64,
+    by: i64,
+    h2: usize,
+    w2: usize,
+    fi: &[f32],
+    fj: &[f32],
+    scale: f32,
+) {
+    let d = fi.len();
+    let g = grid.len().isqrt();
+    for (gy, row) in grid.chunks_exact_mut(g).enumerate() {
+        let cy = by + gy as i64;
+        let lo = bx.max(0);
+        let hi = (bx + g as i64).min(w2 as i64);
+        if cy < 0 || cy >= h2 as i64 || lo >= hi {
+            row.fill(0.0);
+            continue;
+        }
+        let (a, b) = ((lo - bx) as usize, (hi - bx) as usize);
+        row[..a].fill(0.0);
+        row[b..].fill(0.0);
+        let first = cy as usize * w2 + lo as usize;
+        let cells = &fj[first * d..(first + b - a) * d];
+        dots_run(fi, cells, &mut row[a..b], scale);
+    }
+}
+
+/// `out[c] = scale · <a, cells[c]>` for the consecutive cells `cells` (`[out.len(), D]`), each
+/// summed exactly as [`dot`] sums it.
+#[inline(always)]
+fn dots_run(a: &[f32], cells: &[f32], out: &mut [f32], scale: f32) {
+    let d = a.len();
+    let mut groups = out.chunks_exact_mut(DOT_CELLS);
+    for (n, o) in groups.by_ref().enumerate() {
+        dot_group::<DOT_CELLS>(a, &cells[n * DOT_CELLS * d..], o, scale);
+    }
+    let done = out.len() - out.len() % DOT_CELLS;
+    for (c, o) in out[done..].iter_mut().enumerate() {
+        *o = dot(a, &cells[(done + c) * d..(done + c + 1) * d]) * scale;
+    }
+}
+
+/// [`dots_run`] for `N` cells: the same per-cell arithmetic as [`dot`] (lane partial sums in
+/// chunk order, their sum, then the tail), with the cells interleaved.
+#[inline(always)]
+fn dot_group<const N: usize>(a: &[f32], cells: &[f32], out: &mut [f32], scale: f32) {
+    let d = a.len();
+    let full = d - d % DOT_LANES;
+    let mut acc = [[0.0f32; DOT_LANES]; N];
+    for k in (0..full).step_by(DOT_LANES) {
+        let x = &a[k..k + DOT_LANES];
+        for (c, acc_c) in acc.iter_mut().enumerate() {
+            let y = &cells[c * d + k..c * d + k + DOT_LANES];
+            for l in 0..DOT_LANES {
+                acc_c[l] += x[l] * y[l];
+            }
+        }
+    }
+    for (c, (o, acc_c)) in out.iter_mut().zip(&acc).enumerate() {
+        let mut tail = 0.0;
+        for k in full..d {
+            tail += a[k] * cells[c * d + k];
+        }
+        *o = (acc_c.iter().sum::<f32>() + tail) * scale;
+    }
+}
+
 /// `Σ a·b` with [`DOT_LANES`] independent accumulators.
-#[inline]
+#[inline(always)]
 fn dot(a: &[f32], b: &[f32]) -> f32 {
     let mut acc = [0.0f32; DOT_LANES];
     let (ac, bc) = (a.chunks_exact(DOT_LANES), b.chunks_exact(DOT_LANES));
@@ -553,31 +680,6 @@ fn gather_row(
         dst[end..].fill(0.0);
         let base = cy as usize * w2;
         dst[start..end].copy_from_slice(&row[base + x_lo as usize..base + x_hi as usize]);
-    }
-}
-
-/// Fills the gather grid with `cell(index)` for cells inside the map, 0 outside.
-#[inline]
-fn gather_with(
-    grid: &mut [f32],
-    bx: i64,
-    by: i64,
-    h2: usize,
-    w2: usize,
-    radius: usize,
-    cell: impl Fn(usize) -> f32,
-) {
-    let g = 2 * radius + 2;
-    for gy in 0..g {
-        let cy = by + gy as i64;
-        for gx in 0..g {
-            let cx = bx + gx as i64;
-            grid[gy * g + gx] = if cy >= 0 && cy < h2 as i64 && cx >= 0 && cx < w2 as i64 {
-                cell(cy as usize * w2 + cx as usize)
-            } else {
-                0.0
-            };
-        }
     }
 }
 

@@ -321,6 +321,37 @@ impl<'a> FeatureMaps<'a> {
     }
 }
 
+/// Which pyramid levels the on-the-fly lookup computes per pixel.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum AltLevels {
+    /// Every level (what a learned operator reads).
+    #[default]
+    All,
+    /// Levels from the finest up to and including the first whose window maximum
+    /// ([`window_peak`]) lies strictly inside the window ([`peak_is_interior`]); the windows of
+    /// the coarser levels are left 0.
+    UntilInteriorPeak,
+}
+
+/// The index (channel order of the window) and value of the largest entry of one level's
+/// window; the first one wins a tie. `(0, −∞)` for an empty window.
+pub fn window_peak(window: &[f32]) -> (usize, f32) {
+    window
+        .iter()
+        .enumerate()
+        .fold((0, f32::NEG_INFINITY), |acc, (k, v)| {
+            if *v > acc.1 { (k, *v) } else { acc }
+        })
+}
+
+/// Whether window index `best` (of a `(2r+1)²` window in the lookup's channel order) has both
+/// offsets strictly inside `(−r, r)`.
+pub fn peak_is_interior(best: usize, radius: usize) -> bool {
+    let side = 2 * radius + 1;
+    let (ox, oy) = (best / side, best % side);
+    ox > 0 && ox + 1 < side && oy > 0 && oy + 1 < side
+}
+
 /// `(H >> k, W >> k)`: the cell grid of pyramid level `k` (floor sizes).
 pub fn level_shape(h: usize, w: usize, level: usize) -> (usize, usize) {
     (h >> level, w >> level)

@@ -541,6 +541,9 @@ impl Slam {
 
     /// The backend's on-the-fly correlation lookup into `out` `[E, H, W, C]`: `gpu`'s when
     /// given, else the CPU's (the same semantics: [`crate::corr::CorrBackend::lookup_alt`]).
+    /// The CPU computes only the levels the operator reads
+    /// ([`crate::update::UpdateOperator::alt_levels`]); the GPU computes all of them, which
+    /// gives the operator the same values.
     fn corr_alt_into(
         &self,
         gpu: Option<&crate::corr::GpuCorr<'_>>,
@@ -550,7 +553,10 @@ impl Slam {
         out: &mut [f32],
     ) -> Result<(), SlamError> {
         let Some(gpu) = gpu else {
-            return Ok(self.corr.lookup_alt_into(fmaps, edges, coords, out)?);
+            let levels = self.operator.alt_levels();
+            return Ok(self
+                .corr
+                .lookup_alt_levels_into(fmaps, edges, coords, levels, out)?);
         };
         use crate::corr::CorrBackend as _;
         let values = gpu.lookup_alt(fmaps, edges, coords)?;

@@ -25,6 +25,7 @@
 
 use super::photometric::refine_cell;
 use super::{UpdateError, UpdateInput, UpdateOperator, UpdateOutput, check_len};
+use crate::corr::{AltLevels, peak_is_interior, window_peak};
 use rayon::prelude::*;
 
 /// Default lower edge of the peak-cosine smoothstep.
@@ -157,17 +158,11 @@ fn corr_peak(corr: &[f32], levels: usize, radius: usize, cos_scale: f32) -> ([f3
     let mut fallback = ([0.0; 2], false, 0.0);
     for level in 0..levels {
         let window = &corr[level * len..(level + 1) * len];
-        let (best, &peak) =
-            window
-                .iter()
-                .enumerate()
-                .fold((0, &f32::NEG_INFINITY), |acc, (k, v)| {
-                    if *v > *acc.1 { (k, v) } else { acc }
-                });
+        let (best, peak) = window_peak(window);
         let ox = (best / side) as i32 - r;
         let oy = (best % side) as i32 - r;
         let scale = (1u32 << level) as f32;
-        if ox.abs() < r && oy.abs() < r {
+        if peak_is_interior(best, radius) {
             let sx = parabola_vertex(at(level, ox - 1, oy), peak, at(level, ox + 1, oy));
             let sy = parabola_vertex(at(level, ox, oy - 1), peak, at(level, ox, oy + 1));
             return (
@@ -201,6 +196,11 @@ impl ClassicalOperator {
 impl UpdateOperator for ClassicalOperator {
     fn name(&self) -> &str {
         "classical"
+    }
+
+    /// [`corr_peak`] stops at the first level with an interior maximum.
+    fn alt_levels(&self) -> AltLevels {
+        AltLevels::UntilInteriorPeak
     }
 
     fn update(&mut self, input: &UpdateInput<'_>) -> Result<UpdateOutput, UpdateError> {

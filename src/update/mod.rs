@@ -129,6 +129,11 @@ pub trait UpdateOperator: Send {
     fn name(&self) -> &str;
     /// Revisions, confidences and dampings for a batch of edges.
     fn update(&mut self, input: &UpdateInput<'_>) -> Result<UpdateOutput, UpdateError>;
+    /// The correlation levels this operator reads per pixel; the caller may leave the others
+    /// 0 (default: all of them).
+    fn alt_levels(&self) -> crate::corr::AltLevels {
+        crate::corr::AltLevels::All
+    }
 }
 
 pub(crate) fn check_len(
