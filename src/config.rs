@@ -216,7 +216,7 @@ pub struct InputConfig {
     /// At most this many frames; default all.
     pub max_frames: Option<usize>,
     /// Undistort the images with the dataset's distortion model before anything else
-    /// (default false, as DROID-SLAM's TUM setup; EuRoC is always rectified).
+    /// (default false; the TUM preset sets it; EuRoC is always rectified).
     pub undistort: bool,
 }
 
@@ -556,6 +556,11 @@ impl SlamConfig {
                 },
                 crop: Some(TUM_CROP),
                 stride: TUM_STRIDE,
+                // Unlike `test_tum.py`: the fr1/fr2 cameras are distorted (fr1 k1 = 0.26), and
+                // undistorting measured better on fr1/rpy (120 frames, rgbd: 23.7 → 21.8 mm,
+                // rotation 2.17° → 2.03°; 60 frames: 1.58° → 1.23°). fr3 images are already
+                // undistorted (zero coefficients: a no-op).
+                undistort: true,
                 ..InputConfig::default()
             },
             filter: MotionFilterConfig { thresh_px: 1.75 },

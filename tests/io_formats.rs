@@ -266,10 +266,19 @@ fn tum_shared_dataset() {
             ds.timestamp_secs(i).unwrap(),
             row[0].parse::<f64>().unwrap()
         );
+        assert_eq!(
+            src.depth_stamp_secs,
+            Some(row[2].parse::<f64>().unwrap()),
+            "frame {i}"
+        );
     }
 
     // Depth scale: median depth ≈ 0.93 m (PROVENANCE), 78 % valid.
     let f = ds.frame(0).unwrap();
+    assert_eq!(
+        f.depth_tstamp_secs,
+        ds.source_frame(0).unwrap().depth_stamp_secs
+    );
     assert_eq!(f.image.dimensions(), (640, 480));
     let depth = f.depth_m.as_ref().unwrap();
     let median = depth.median_valid().unwrap();

@@ -832,3 +832,41 @@ fn features_report_settings() {
         );
     }
 }
+
+#[test]
+fn warp_depth_moves_a_plane_with_the_camera() {
+    use densa::io::DepthMap;
+    use densa::slam::warp_depth;
+    let (w, h) = (40u32, 30u32);
+    let k = Intrinsics::new(50.0, 50.0, 19.5, 14.5);
+    let mut plane = DepthMap::zeros(w, h);
+    plane.data.iter_mut().for_each(|d| *d = 2.0);
+    plane.data[5] = 0.0; // a hole stays a hole
+    // Identity: the same map.
+    assert_eq!(warp_depth(&plane, &k, &Se3::IDENTITY).data, plane.data);
+    // The camera 0.5 m closer: the plane is at 1.5 m wherever something lands, the centre
+    // pixel included, and the border (which the shrunken view no longer fills) is empty.
+    let closer = warp_depth(
+        &plane,
+        &k,
+        &Se3::from_translation(DVec3::new(0.0, 0.0, -0.5)),
+    );
+    let centre = (14 * w + 19) as usize;
+    assert_eq!(closer.data[centre], 1.5);
+    assert!(
+        closer
+            .data
+            .iter()
+            .all(|d| *d == 0.0 || (*d - 1.5).abs() < 1e-6)
+    );
+    assert_eq!(closer.data[0], 0.0);
+    // A sideways move of 0.08 m at 2 m shifts the image by f·t/z = 2 px.
+    let side = warp_depth(
+        &plane,
+        &k,
+        &Se3::from_translation(DVec3::new(0.08, 0.0, 0.0)),
+    );
+    assert_eq!(side.data[centre + 2], 2.0);
+    assert!(side.data[..(w as usize)].iter().take(2).all(|d| *d == 0.0));
+    assert_eq!(side.data[5 + 2], 0.0, "the hole moved with the image");
+}

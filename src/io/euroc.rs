@@ -365,6 +365,7 @@ pub fn open(dir: &Path, options: &LoadOptions) -> Result<SequenceDataset, Datase
                 left: c.path.clone(),
                 right: Some((*r).clone()),
                 depth: None,
+                depth_stamp_secs: None,
             })
         })
         .collect();

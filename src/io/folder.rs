@@ -149,6 +149,7 @@ pub fn open(dir: &Path, options: &LoadOptions) -> Result<SequenceDataset, Datase
             left,
             right: None,
             depth: None,
+            depth_stamp_secs: None,
         })
         .collect();
     let parts = SequenceParts {

@@ -117,6 +117,9 @@ pub struct Frame {
     pub intrinsics: Intrinsics,
     /// Metric depth registered to `image`, same size, for RGB-D datasets.
     pub depth_m: Option<DepthMap>,
+    /// When `depth_m` was captured, seconds (TUM's Kinect streams are not synchronised: the
+    /// associated depth map is up to 20 ms away); `None` means at `tstamp_secs`.
+    pub depth_tstamp_secs: Option<f64>,
 }
 
 impl Frame {

@@ -167,6 +167,7 @@ pub fn open(dir: &Path, options: &LoadOptions) -> Result<SequenceDataset, Datase
             left: l.clone(),
             right,
             depth: None,
+            depth_stamp_secs: None,
         });
     }
     let poses_path = dir.join("poses.txt");

@@ -24,6 +24,8 @@ pub struct SourceFrame {
     pub right: Option<PathBuf>,
     /// The depth image file, for RGB-D.
     pub depth: Option<PathBuf>,
+    /// When the depth image was captured, seconds (`None`: with the image).
+    pub depth_stamp_secs: Option<f64>,
 }
 
 /// How source images are resampled before resizing.
@@ -324,6 +326,7 @@ impl Dataset for SequenceDataset {
             right,
             intrinsics: self.intrinsics,
             depth_m,
+            depth_tstamp_secs: src.depth_stamp_secs,
         })
     }
 

@@ -186,6 +186,7 @@ pub fn open(dir: &Path, options: &LoadOptions) -> Result<SequenceDataset, Datase
                 left: r.path.clone(),
                 right: None,
                 depth: None,
+                depth_stamp_secs: None,
             })
             .collect(),
         Some(depth) => {
@@ -201,6 +202,7 @@ pub fn open(dir: &Path, options: &LoadOptions) -> Result<SequenceDataset, Datase
                         left: r.path.clone(),
                         right: None,
                         depth: Some(depth[j].path.clone()),
+                        depth_stamp_secs: Some(depth[j].stamp_secs),
                     })
                 })
                 .collect();

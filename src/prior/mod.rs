@@ -221,6 +221,7 @@ pub fn crop_frame(frame: &Frame, rect: (u32, u32, u32, u32)) -> Frame {
         right,
         intrinsics,
         depth_m,
+        depth_tstamp_secs: frame.depth_tstamp_secs,
     }
 }
 

@@ -83,6 +83,7 @@ impl Dataset for SimDataset {
             right: f.right_rgb,
             intrinsics: self.scene.intrinsics(),
             depth_m: Some(f.depth),
+            depth_tstamp_secs: None,
         })
     }
 

@@ -160,6 +160,12 @@ pub struct SystemTuning {
     pub max_lost_frames: usize,
     /// Huber threshold of every BA, grid pixels (default [`DEFAULT_HUBER_PX`]).
     pub huber_px: f64,
+    /// RGB-D: move each depth map from its own capture time to its image's
+    /// ([`Frame::depth_tstamp_secs`]) with the constant-velocity motion ([`warp_depth`]).
+    /// Default false: on TUM fr1/rpy (depth 7.3 ms after the image on average) it changed
+    /// the ATE by less than the run-to-run spread of small numerical changes (120 frames:
+    /// 23.7 mm without, 22.1 mm with; 60 frames: 21.4 and 22.3 mm).
+    pub depth_time_sync: bool,
     /// The weight-free operator's settings.
     pub operator: ClassicalConfig,
 }
@@ -189,6 +195,45 @@ pub const DEFAULT_MAX_LOST_FRAMES: usize = 10;
 pub const BACKEND_WGPU: &str = "wgpu";
 /// [`Slam::backend_name`] on the CPU.
 pub const BACKEND_CPU: &str = "cpu";
+/// Depth–image time offsets below this are not corrected, seconds.
+const DEPTH_SYNC_MIN_SECS: f64 = 1e-6;
+
+/// `depth` (captured by a camera with intrinsics `k`) seen from a camera at
+/// `image_from_depth`: each valid pixel is back-projected, moved, and splatted to its
+/// nearest pixel, the nearest surface winning; pixels nothing lands on are invalid (0).
+pub fn warp_depth(
+    depth: &crate::io::DepthMap,
+    k: &crate::geometry::Intrinsics,
+    image_from_depth: &Se3,
+) -> crate::io::DepthMap {
+    let (w, h) = (depth.width as usize, depth.height as usize);
+    let mut out = crate::io::DepthMap::zeros(depth.width, depth.height);
+    for y in 0..h {
+        for x in 0..w {
+            let z = depth.data[y * w + x];
+            if !(z.is_finite() && z > 0.0) {
+                continue;
+            }
+            let p = k.backproject(DVec2::new(x as f64, y as f64), 1.0 / z as f64, None, None);
+            let q = image_from_depth.act(p);
+            if q.z <= 0.0 {
+                continue;
+            }
+            let uv = k.proj(q, None);
+            let (u, v) = (uv.x.round(), uv.y.round());
+            if u < 0.0 || v < 0.0 || u >= w as f64 || v >= h as f64 {
+                continue;
+            }
+            let c = v as usize * w + u as usize;
+            let zq = q.z as f32;
+            if out.data[c] == 0.0 || zq < out.data[c] {
+                out.data[c] = zq;
+            }
+        }
+    }
+    out
+}
+
 /// Inverse depth given to pixels without any depth information (1/m).
 const DEFAULT_DISP: f64 = 0.5;
 
@@ -204,6 +249,7 @@ impl Default for SystemTuning {
             confident_weight: DEFAULT_CONFIDENT_WEIGHT,
             max_lost_frames: DEFAULT_MAX_LOST_FRAMES,
             huber_px: DEFAULT_HUBER_PX,
+            depth_time_sync: false,
             operator: ClassicalConfig::default(),
         }
     }
@@ -329,6 +375,8 @@ pub struct Slam {
     records: Vec<FrameRecord>,
     last_cam_from_world: Option<Se3>,
     velocity: Se3,
+    /// The time `velocity` spans (between the last two tracked frames), seconds.
+    velocity_dt_secs: Option<f64>,
     lost_in_row: usize,
     stages: StageSecs,
     stopped: Option<String>,
@@ -422,6 +470,7 @@ impl Slam {
             records: Vec::new(),
             last_cam_from_world: None,
             velocity: Se3::IDENTITY,
+            velocity_dt_secs: None,
             lost_in_row: 0,
             stages: StageSecs::default(),
             stopped: None,
@@ -617,7 +666,12 @@ impl Slam {
             _ => None,
         };
         let sensor_disp = match (self.mode, &frame.depth_m) {
-            (SlamMode::Rgbd, Some(d)) => Some(self.grid_disp(d)),
+            (SlamMode::Rgbd, Some(d)) => match self.depth_to_image_time(frame) {
+                Some(image_from_depth) => {
+                    Some(self.grid_disp(&warp_depth(d, &frame.intrinsics, &image_from_depth)))
+                }
+                None => Some(self.grid_disp(d)),
+            },
             (SlamMode::Rgbd, None) => {
                 return Err(SlamError::Input(format!(
                     "frame {}: rgbd mode needs a depth image",
@@ -637,6 +691,21 @@ impl Slam {
             sensor_disp,
             color: image::imageops::thumbnail(&frame.image, self.gw as u32, self.gh as u32),
         })
+    }
+
+    /// The motion from `frame`'s depth capture time to its image time under the current
+    /// constant-velocity estimate, `exp(−(t_d − t)/Δt · log V)` with `V` the last
+    /// frame-to-frame motion over `Δt`; `None` when there is nothing to correct (the same
+    /// time, no velocity yet, or [`SystemTuning::depth_time_sync`] off).
+    fn depth_to_image_time(&self, frame: &Frame) -> Option<Se3> {
+        let td = frame.depth_tstamp_secs?;
+        let dt = self.velocity_dt_secs?;
+        let offset = td - frame.tstamp_secs;
+        if !self.tuning.depth_time_sync || offset.abs() < DEPTH_SYNC_MIN_SECS {
+            return None;
+        }
+        let xi = self.velocity.log().map(|v| -v * offset / dt);
+        Some(Se3::exp(&xi))
     }
 
     /// Whether BA has a depth term (a sensor, or the prior's metric depth).
@@ -761,6 +830,11 @@ impl Slam {
             self.lost_in_row = 0;
         }
         self.velocity = pose * last.inverse();
+        self.velocity_dt_secs = self
+            .records
+            .last()
+            .map(|r| frame.tstamp_secs - r.tstamp_secs)
+            .filter(|dt| *dt > 0.0);
         self.last_cam_from_world = Some(pose);
         let ref_pose = self.keyframes[r].cam_from_world;
         let is_keyframe = !lost && flow > self.config.filter.thresh_px;
