@@ -136,8 +136,8 @@ fn corr_volume_f16(@builtin(global_invocation_id) gid: vec3<u32>) {
 
 // ---------------------------------------------------------------------------------------------
 // Row-uniform variant (`corr_volume_rows`, `corr_volume_rows_f16`; the default on CPU adapters
-// such as lavapipe, which run the invocations of a workgroup as SIMD lanes). Each invocation
-// computes ROWS_BLOCK (8) rows × BLOCK (4) columns: 12 vec4 loads per 128 multiply-adds (the
+// without subgroups; with subgroups corr_volume_tex.wgsl is ~18x faster on lavapipe). Each
+// invocation computes ROWS_BLOCK (8) rows × BLOCK (4) columns: 12 vec4 loads per 128 multiply-adds (the
 // 4x4 kernel: 8 per 64), no shared memory, no barriers. The 8 rows come from the workgroup id
 // alone when WG_Y = 1, so they are the same for every invocation of a workgroup. A workgroup
 // covers (WG_X · 4) columns × (WG_Y · 8) rows. Dispatch [ceil(P / (4·WG_X)),

@@ -15,6 +15,7 @@ use super::{
     CorrBackend, CorrConfig, CorrError, CorrPyramid, CpuCorr, Edge, FeatureMaps, GpuCorr,
     GpuCorrOptions, VolumeKernelKind, VolumeStorage, reference,
 };
+use crate::corr::gpu::tex_kernel_supported;
 use crate::gpu::{GpuContext, GpuOptions};
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, Par};
@@ -38,16 +39,19 @@ pub const DEFAULT_SWEEP_SHAPE: BenchShape = BenchShape {
     w: 40,
     d: DEFAULT_DIM,
 };
-/// Volume kernels and workgroups the sweep compares by default.
-pub const DEFAULT_SWEEP: [(VolumeKernelKind, [u32; 2]); 8] = [
+/// Volume kernels and workgroups the sweep compares by default (entries the adapter cannot
+/// run, e.g. [`VolumeKernelKind::TexRows32x8`] without subgroups, are skipped with a note).
+pub const DEFAULT_SWEEP: [(VolumeKernelKind, [u32; 2]); 10] = [
     (VolumeKernelKind::Block4x4, [8, 8]),
     (VolumeKernelKind::Block4x4, [64, 1]),
-    (VolumeKernelKind::Rows8x4, [8, 1]),
     (VolumeKernelKind::Rows8x4, [16, 1]),
-    (VolumeKernelKind::Rows8x4, [32, 1]),
     (VolumeKernelKind::Rows8x4, [64, 1]),
     (VolumeKernelKind::Rows8x4, [128, 1]),
     (VolumeKernelKind::Rows8x4, [8, 8]),
+    (VolumeKernelKind::TexRows32x8, [8, 1]),
+    (VolumeKernelKind::TexRows32x8, [16, 1]),
+    (VolumeKernelKind::TexRows32x8, [32, 1]),
+    (VolumeKernelKind::TexRows32x8, [64, 1]),
 ];
 /// Clock ticks per second of `/proc/self/stat` (Linux `USER_HZ`).
 const USER_HZ: f64 = 100.0;
@@ -205,6 +209,8 @@ pub struct CorrBenchReport {
     pub sweep_shape: BenchShape,
     /// GPU volume throughput per kernel and workgroup (empty without an adapter).
     pub volume_sweep: Vec<SweepReport>,
+    /// Sweep entries the adapter cannot run, with the reason.
+    pub sweep_skipped: Vec<String>,
     /// Per shape.
     pub shapes: Vec<ShapeReport>,
 }
@@ -478,6 +484,7 @@ pub fn run(options: &BenchOptions) -> Result<CorrBenchReport, CorrError> {
         shapes.push(report);
     }
     let mut volume_sweep = Vec::new();
+    let mut sweep_skipped = Vec::new();
     if let Some(c) = &ctx {
         let shape = &options.sweep_shape;
         let (h, w, d) = (shape.h, shape.w, shape.d);
@@ -487,6 +494,12 @@ pub fn run(options: &BenchOptions) -> Result<CorrBenchReport, CorrError> {
             .map(|n| Edge::new(n % BENCH_FRAMES, (n + 1) % BENCH_FRAMES))
             .collect();
         for &(kernel, workgroup) in &options.volume_sweep {
+            if kernel == VolumeKernelKind::TexRows32x8 && !tex_kernel_supported(c) {
+                sweep_skipped.push(format!(
+                    "{kernel:?} {workgroup:?}: the adapter has no subgroups of at least 8 lanes"
+                ));
+                continue;
+            }
             let g = GpuCorr::new(
                 c,
                 options.config,
@@ -530,6 +543,7 @@ pub fn run(options: &BenchOptions) -> Result<CorrBenchReport, CorrError> {
         gpu_volume_kernel: gpu.as_ref().map(|g| g.volume_kernel()),
         sweep_shape: options.sweep_shape,
         volume_sweep,
+        sweep_skipped,
         shapes,
     })
 }
@@ -579,9 +593,12 @@ impl CorrBenchReport {
                 "volume kernel sweep at {} x {}x{}, D {}:\n",
                 sh.edges, sh.h, sh.w, sh.d
             ));
+            for note in &self.sweep_skipped {
+                s.push_str(&format!("  skipped {note}\n"));
+            }
             for r in &self.volume_sweep {
                 s.push_str(&format!(
-                    "  {:<9} {:>9} {:9.1} ms {:7.2} GFLOP/s\n",
+                    "  {:<11} {:>9} {:9.1} ms {:7.2} GFLOP/s\n",
                     format!("{:?}", r.kernel),
                     format!("{:?}", r.workgroup),
                     r.volume_ms,

@@ -5,16 +5,37 @@
 //! - `corr_volume` / `corr_volume_f16` ([`VolumeKernelKind::Block4x4`]): register-blocked
 //!   GEMM, each invocation a 4×4 block of `C` from vec4 loads along D.
 //!   `corr_volume_rows` / `corr_volume_rows_f16` ([`VolumeKernelKind::Rows8x4`], the default
-//!   on CPU adapters): 8 rows × 4 columns per invocation, the rows taken from the workgroup id
-//!   (uniform over a workgroup when `WG_Y = 1`), 12 vec4 loads per 128 multiply-adds instead of
-//!   8 per 64; neither uses shared memory or barriers (very expensive on lavapipe). Both sum in
-//!   the same order, so they give the same bits. The workgroup shape `[WG_X, WG_Y]` is a WGSL
-//!   `override` set from [`GpuCorrOptions::volume_workgroup`] (default per adapter, see
+//!   on CPU adapters without subgroups): 8 rows × 4 columns per invocation, the rows taken
+//!   from the workgroup id (uniform over a workgroup when `WG_Y = 1`), 12 vec4 loads per 128
+//!   multiply-adds instead of 8 per 64; neither uses shared memory or barriers (very expensive
+//!   on lavapipe).
+//!   `corr_volume_tex` / `corr_volume_tex_f16` (`shaders/corr_volume_tex.wgsl`,
+//!   [`VolumeKernelKind::TexRows32x8`], the default on CPU adapters with subgroups): 32 rows ×
+//!   8 columns per invocation, the features read through an `rgba32float` texture, and each
+//!   group of 8 rows fetched once per subgroup (lane `l` fetches row `8g + l`,
+//!   `subgroupBroadcast` hands it to every lane): 12 texel fetches per 1024 multiply-adds.
+//!   All three sum in the same order (`c + a · B` per vec4 step), so they give the same bits
+//!   (asserted on lavapipe by `tests/corr_gpu.rs`).
+//!   The workgroup shape `[WG_X, WG_Y]` is a WGSL `override` set from
+//!   [`GpuCorrOptions::volume_workgroup`] (default per adapter, see
 //!   [`VolumeKernelKind::resolve`]); one dispatch covers every edge of a chunk (`z` = edge).
 //! - `corr_pool` / `corr_pool_f16`: level `k` from `k − 1` (2×2 average, floor sizes).
 //! - `corr_sample` / `corr_sample_f16`: one level of the lookup, one invocation per pixel.
 //! - `corr_pool_fmap`, `corr_alt`: the feature pyramid of the chunk's frames and the
 //!   on-the-fly lookup (no volume).
+//!
+//! ## Why the texture kernel on lavapipe (llvmpipe, Mesa 22.3.6, LLVM 15, measured)
+//! llvmpipe runs a workgroup's invocations as SIMD lanes (8 with AVX2). Every storage-buffer
+//! load becomes a loop over the lanes with a bounds-check branch per component, whether the
+//! address is uniform or not (workgroup memory too, hence slow shared-memory tiling), while a
+//! `textureLoad` is a branchless gather and a `subgroupBroadcast` from a constant lane is one
+//! shuffle. GFLOP per CPU-second of the volume (1 edge, 30×40, D = 128, 2-core VM; the
+//! per-CPU-second figure cancels other load on the machine; GFLOP/s with both cores free is
+//! about twice it): `Block4x4` 0.41, `Rows8x4` 0.57, `Rows8x4` reading a texture 3.85, plus the
+//! row broadcast 6.2, 16 rows × 4 columns 8.1, 32 × 4 9.4, 32 × 8 11.3 (generated code),
+//! 64 × 8 11.3; this shader 10.2 (a local array in the store doubled the time: scratch
+//! memory). With no fetches at all the 32 × 4 arithmetic alone reaches 15: the accumulators
+//! (one AVX register per output and lane) spill, so larger blocks stop paying.
 //!
 //! ## Storage
 //! Every level is an `array<u32>` of rows `[E·P, row_words]`: f32 bits
@@ -29,7 +50,10 @@
 //! [`GpuCorrOptions::max_binding_bytes`]): a chunk's level-0 volume, its lookup output and the
 //! features of the frames it uses (uploaded per chunk, with frame indices remapped) each fit
 //! one binding. On lavapipe (128 MiB bindings) a 48×64 f32 volume of 36 MiB gives 3 edges per
-//! chunk; f16 gives 7.
+//! chunk; f16 gives 7. [`VolumeKernelKind::TexRows32x8`] uploads the chunk's features as one
+//! `rgba32float` texture instead of a buffer (same bytes, the last texel line padded with
+//! zeros), so a chunk also holds at most the frames that fit `max_texture_dimension_2d`²
+//! texels (rows wrapped over texel lines, see `shaders/corr_volume_tex.wgsl`).
 //!
 //! The results match [`super::cpu::CpuCorr`] within f32 rounding (f16 storage: within the
 //! binary16 rounding of the volume, see `tests/corr_gpu.rs`).
@@ -40,6 +64,7 @@ use super::{
     level_shape,
 };
 use crate::gpu::gpu_data::{CorrAltParams, CorrPoolParams, CorrSampleParams, CorrVolumeParams};
+use crate::gpu::pipeline::KernelResource;
 use crate::gpu::{
     BindingKind, ComputeKernel, GpuBuffer, GpuContext, GpuError, GpuTimer, KernelSpec, ShaderId,
     UniformBuffer, dispatch_size, dispatch_size_2d,
@@ -56,9 +81,24 @@ pub const ROWS_BLOCK: u32 = 8;
 /// Default workgroup `[WG_X, WG_Y]` of [`VolumeKernelKind::Block4x4`] (tile 32×32 outputs),
 /// for GPUs; not tuned on one (no discrete GPU was available).
 pub const DEFAULT_VOLUME_WORKGROUP: [u32; 2] = [8, 8];
-/// Default workgroup of [`VolumeKernelKind::Rows8x4`] on CPU adapters, the fastest shape
-/// measured on lavapipe (`densa bench corr`, `volume_sweep`).
+/// Default workgroup of [`VolumeKernelKind::Rows8x4`] (on CPU adapters without subgroups),
+/// the fastest shape measured for it on lavapipe (`densa bench corr`, `volume_sweep`).
 pub const DEFAULT_CPU_VOLUME_WORKGROUP: [u32; 2] = [64, 1];
+/// Rows per invocation of `corr_volume_tex` (shared by the subgroup). Keep in sync with
+/// `TEX_ROWS` in `shaders/corr_volume_tex.wgsl`.
+pub const TEX_ROWS: u32 = 32;
+/// Columns per invocation of `corr_volume_tex`. Keep in sync with `TEX_COLS` in
+/// `shaders/corr_volume_tex.wgsl`.
+pub const TEX_COLS: u32 = 8;
+/// Lanes that fetch and broadcast one group of 8 rows in `corr_volume_tex`: the subgroup size
+/// it needs at least, and the multiple `WG_X` must be. Keep in sync with `BCAST_LANES` in
+/// `shaders/corr_volume_tex.wgsl`.
+pub const TEX_BCAST_LANES: u32 = 8;
+/// Default workgroup of [`VolumeKernelKind::TexRows32x8`], the fastest measured on lavapipe
+/// (`[8, 1]`, `[16, 1]`, `[32, 1]` within noise; 16 kept).
+pub const DEFAULT_TEX_VOLUME_WORKGROUP: [u32; 2] = [16, 1];
+/// Texel size of the `rgba32float` feature texture, bytes.
+const TEXEL_BYTES: u32 = 16;
 /// Keep in sync with `CORR_POOL_WG_SIZE` in `shaders/corr_pool.wgsl`.
 const POOL_WG_SIZE: u32 = 64;
 /// Keep in sync with `CORR_SAMPLE_WG_SIZE` in `shaders/corr_sample.wgsl`.
@@ -91,9 +131,13 @@ pub enum VolumeKernelKind {
     /// `corr_volume`: 4×4 outputs per invocation, workgroup `[WG_X, WG_Y]` any shape.
     Block4x4,
     /// `corr_volume_rows`: 8 rows × 4 columns per invocation, the rows uniform over the
-    /// workgroup when `WG_Y = 1` (no per-lane gathers of frame-i features on drivers that
-    /// vectorise across invocations); no shared memory, no barriers.
+    /// workgroup when `WG_Y = 1`; no shared memory, no barriers.
     Rows8x4,
+    /// `corr_volume_tex`: 32 rows × 8 columns per invocation, features read through a
+    /// texture, rows fetched once per subgroup and broadcast. Needs `Features::SUBGROUP` with
+    /// subgroups of at least [`TEX_BCAST_LANES`] lanes, `WG_Y = 1` and `WG_X` a multiple of
+    /// [`TEX_BCAST_LANES`]. The fastest on lavapipe (see the module docs).
+    TexRows32x8,
 }
 
 impl VolumeKernelKind {
@@ -101,29 +145,42 @@ impl VolumeKernelKind {
     pub fn block(self) -> [u32; 2] {
         match self {
             Self::Rows8x4 => [VOLUME_BLOCK, ROWS_BLOCK],
+            Self::TexRows32x8 => [TEX_COLS, TEX_ROWS],
             Self::Auto | Self::Block4x4 => [VOLUME_BLOCK, VOLUME_BLOCK],
         }
     }
 
     /// The concrete kernel and workgroup for an adapter of `device_type` (when `self` or
-    /// `workgroup` is left to the adapter).
+    /// `workgroup` is left to the adapter). `broadcast_ok`: the device runs
+    /// [`Self::TexRows32x8`] (subgroups of at least [`TEX_BCAST_LANES`] lanes, see
+    /// [`tex_kernel_supported`]). Auto: `TexRows32x8` on CPU adapters that can, else
+    /// `Rows8x4` on CPU adapters, else `Block4x4`.
     pub fn resolve(
         self,
         workgroup: Option<[u32; 2]>,
         device_type: wgpu::DeviceType,
+        broadcast_ok: bool,
     ) -> (Self, [u32; 2]) {
         let cpu = device_type == wgpu::DeviceType::Cpu;
         let kind = match self {
+            Self::Auto if cpu && broadcast_ok => Self::TexRows32x8,
             Self::Auto if cpu => Self::Rows8x4,
             Self::Auto => Self::Block4x4,
             k => k,
         };
         let wg = workgroup.unwrap_or(match kind {
             Self::Rows8x4 => DEFAULT_CPU_VOLUME_WORKGROUP,
+            Self::TexRows32x8 => DEFAULT_TEX_VOLUME_WORKGROUP,
             _ => DEFAULT_VOLUME_WORKGROUP,
         });
         (kind, wg)
     }
+}
+
+/// Whether `ctx` can run [`VolumeKernelKind::TexRows32x8`]: `Features::SUBGROUP` enabled and a
+/// smallest subgroup of at least [`TEX_BCAST_LANES`] lanes.
+pub fn tex_kernel_supported(ctx: &GpuContext) -> bool {
+    ctx.has_features(wgpu::Features::SUBGROUP) && ctx.info.subgroup_min_size >= TEX_BCAST_LANES
 }
 
 /// Options of the GPU backend.
@@ -176,6 +233,24 @@ pub const CORR_VOLUME_ROWS_F16: KernelSpec = KernelSpec {
     shader: ShaderId::CorrVolume,
     entry: "corr_volume_rows_f16",
     bindings: VOLUME_BINDINGS,
+};
+const VOLUME_TEX_BINDINGS: &[BindingKind] = &[
+    BindingKind::Uniform,
+    BindingKind::Texture2dFloat,
+    BindingKind::StorageRead,
+    BindingKind::StorageReadWrite,
+];
+/// `corr_volume_tex` (f32 words; features in a texture).
+pub const CORR_VOLUME_TEX: KernelSpec = KernelSpec {
+    shader: ShaderId::CorrVolumeTex,
+    entry: "corr_volume_tex",
+    bindings: VOLUME_TEX_BINDINGS,
+};
+/// `corr_volume_tex_f16` (packed f16 words; features in a texture).
+pub const CORR_VOLUME_TEX_F16: KernelSpec = KernelSpec {
+    shader: ShaderId::CorrVolumeTex,
+    entry: "corr_volume_tex_f16",
+    bindings: VOLUME_TEX_BINDINGS,
 };
 /// `corr_volume_f16` (packed f16 words).
 pub const CORR_VOLUME_F16: KernelSpec = KernelSpec {
@@ -242,10 +317,31 @@ impl VolumeKernel {
         storage: VolumeStorage,
         workgroup: Option<[u32; 2]>,
     ) -> Result<Self, CorrError> {
-        let (kind, workgroup) = kind.resolve(workgroup, ctx.info.device_type);
+        let broadcast_ok = tex_kernel_supported(ctx);
+        let (kind, workgroup) = kind.resolve(workgroup, ctx.info.device_type, broadcast_ok);
+        if kind == VolumeKernelKind::TexRows32x8 && !broadcast_ok {
+            return Err(CorrError::Config {
+                field: "volume_kernel",
+                value: format!("{kind:?}"),
+                expected: format!(
+                    "a kernel this adapter runs: TexRows32x8 needs the SUBGROUP feature with \
+                     subgroups of at least {TEX_BCAST_LANES} lanes (adapter `{}`: {}, smallest \
+                     subgroup {})",
+                    ctx.info.name,
+                    if ctx.has_features(wgpu::Features::SUBGROUP) {
+                        "SUBGROUP"
+                    } else {
+                        "no SUBGROUP"
+                    },
+                    ctx.info.subgroup_min_size
+                ),
+            });
+        }
         let spec = match (kind, storage) {
             (VolumeKernelKind::Rows8x4, VolumeStorage::F32) => &CORR_VOLUME_ROWS,
             (VolumeKernelKind::Rows8x4, VolumeStorage::F16) => &CORR_VOLUME_ROWS_F16,
+            (VolumeKernelKind::TexRows32x8, VolumeStorage::F32) => &CORR_VOLUME_TEX,
+            (VolumeKernelKind::TexRows32x8, VolumeStorage::F16) => &CORR_VOLUME_TEX_F16,
             (_, VolumeStorage::F32) => &CORR_VOLUME,
             (_, VolumeStorage::F16) => &CORR_VOLUME_F16,
         };
@@ -256,6 +352,18 @@ impl VolumeKernel {
             && wx <= limits.max_compute_workgroup_size_x
             && wy <= limits.max_compute_workgroup_size_y
             && wx.saturating_mul(wy) <= limits.max_compute_invocations_per_workgroup;
+        if kind == VolumeKernelKind::TexRows32x8
+            && (wy != 1 || wx == 0 || !wx.is_multiple_of(TEX_BCAST_LANES))
+        {
+            return Err(CorrError::Config {
+                field: "volume_workgroup",
+                value: format!("{workgroup:?}"),
+                expected: format!(
+                    "[WG_X, 1] with WG_X a multiple of {TEX_BCAST_LANES} for TexRows32x8 (its \
+                     rows are shared by each subgroup)"
+                ),
+            });
+        }
         if !ok {
             return Err(CorrError::Config {
                 field: "volume_workgroup",
@@ -287,6 +395,14 @@ impl VolumeKernel {
             workgroup,
         })
     }
+}
+
+/// The features of one chunk as the volume kernel reads them.
+enum FeatureUpload {
+    /// `[F_chunk, P, D / 4]` vec4 storage buffer (`corr_volume`, `corr_volume_rows`).
+    Buffer(GpuBuffer<f32>),
+    /// The texture of `corr_volume_tex` and its view.
+    Texture((wgpu::Texture, wgpu::TextureView)),
 }
 
 /// One chunk of edges on the device: its pyramid levels.
@@ -431,12 +547,14 @@ impl<'a> GpuCorr<'a> {
         }
     }
 
-    /// Splits `edges` into chunks: at most `max_edges` edges and `max_frames` distinct frames.
+    /// Splits `edges` into chunks: at most `max_edges` edges and `max_frames` distinct frames
+    /// (from the binding limit, and at most `frame_cap`, another limit on frames per chunk).
     fn plan(
         &self,
         edges: &[Edge],
         per_edge_bytes: u64,
         per_frame_bytes: u64,
+        frame_cap: u64,
         what: &str,
     ) -> Result<Vec<ChunkPlan>, CorrError> {
         let limit = self.binding_limit_bytes();
@@ -450,7 +568,7 @@ impl<'a> GpuCorr<'a> {
         };
         let max_edges = limit / per_edge_bytes.max(1);
         // An edge may use two frames.
-        let max_frames = limit / per_frame_bytes.max(1);
+        let max_frames = (limit / per_frame_bytes.max(1)).min(frame_cap);
         if max_edges == 0 {
             return Err(too_large(per_edge_bytes));
         }
@@ -488,6 +606,90 @@ impl<'a> GpuCorr<'a> {
             plans.push(cur);
         }
         Ok(plans)
+    }
+
+    /// Frames per chunk the feature texture of [`VolumeKernelKind::TexRows32x8`] can hold:
+    /// rows of `D / 4` texels, `max_texture_dimension_2d / (D / 4)` rows per texel line, at
+    /// most `max_texture_dimension_2d` lines.
+    fn texture_frame_cap(&self, p: usize, d: usize) -> Result<u64, CorrError> {
+        let max_dim = u64::from(self.ctx.limits().max_texture_dimension_2d);
+        let d4 = (d / 4) as u64;
+        let rows_per_line = max_dim / d4.max(1);
+        let cap = rows_per_line.saturating_mul(max_dim) / (p as u64).max(1);
+        if cap < 2 {
+            return Err(CorrError::Config {
+                field: "volume_kernel",
+                value: "TexRows32x8".to_string(),
+                expected: format!(
+                    "feature maps whose two frames fit one texture ({} rows of D/4 = {d4} \
+                     texels at max_texture_dimension_2d {max_dim}; P = {p}), or another kernel",
+                    rows_per_line.saturating_mul(max_dim)
+                ),
+            });
+        }
+        Ok(cap)
+    }
+
+    /// Uploads feature rows (`[rows, D]` f32, row-major) as the `rgba32float` texture of
+    /// `corr_volume_tex`: width `rows_per_line · d4` texels, row `n` at texel
+    /// `((n mod rows_per_line) · d4, n / rows_per_line)`, the tail of the last line zero.
+    fn feature_texture(
+        &self,
+        feats: &[f32],
+        d4: usize,
+    ) -> Result<(wgpu::Texture, wgpu::TextureView), CorrError> {
+        let ctx = self.ctx;
+        let max_dim = ctx.limits().max_texture_dimension_2d as usize;
+        let rows = feats.len() / (4 * d4).max(1);
+        let rows_per_line = (max_dim / d4.max(1)).min(rows).max(1);
+        let width = rows_per_line * d4;
+        let height = rows.div_ceil(rows_per_line).max(1);
+        if width > max_dim || height > max_dim {
+            return Err(CorrError::Gpu(GpuError::Validation {
+                label: "corr feature texture".to_string(),
+                message: format!(
+                    "{width}×{height} texels exceeds max_texture_dimension_2d {max_dim}"
+                ),
+            }));
+        }
+        let mut texels = feats.to_vec();
+        texels.resize(width * height * 4, 0.0);
+        let size = wgpu::Extent3d {
+            width: width as u32,
+            height: height as u32,
+            depth_or_array_layers: 1,
+        };
+        let label = "corr feature texture";
+        let texture = ctx.scoped(label, || {
+            let texture = ctx.device.create_texture(&wgpu::TextureDescriptor {
+                label: Some(label),
+                size,
+                mip_level_count: 1,
+                sample_count: 1,
+                dimension: wgpu::TextureDimension::D2,
+                format: wgpu::TextureFormat::Rgba32Float,
+                usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
+                view_formats: &[],
+            });
+            ctx.queue.write_texture(
+                wgpu::TexelCopyTextureInfo {
+                    texture: &texture,
+                    mip_level: 0,
+                    origin: wgpu::Origin3d::ZERO,
+                    aspect: wgpu::TextureAspect::All,
+                },
+                bytemuck::cast_slice(&texels),
+                wgpu::TexelCopyBufferLayout {
+                    offset: 0,
+                    bytes_per_row: Some(width as u32 * TEXEL_BYTES),
+                    rows_per_image: Some(height as u32),
+                },
+                size,
+            );
+            texture
+        })?;
+        let view = texture.create_view(&wgpu::TextureViewDescriptor::default());
+        Ok((texture, view))
     }
 
     fn local_edges(plan: &ChunkPlan) -> Vec<[u32; 2]> {
@@ -554,10 +756,17 @@ impl<'a> GpuCorr<'a> {
             })
         };
         let row_words0 = self.row_words(p);
+        let tex = self.volume.kind == VolumeKernelKind::TexRows32x8;
+        let frame_cap = if tex {
+            self.texture_frame_cap(p, d)?
+        } else {
+            u64::MAX
+        };
         let plans = self.plan(
             edges,
             (p * row_words0) as u64 * WORD_BYTES,
             (p * d) as u64 * WORD_BYTES,
+            frame_cap,
             "volume",
         )?;
         let timer = if profile {
@@ -577,8 +786,17 @@ impl<'a> GpuCorr<'a> {
             for &f in &plan.frames {
                 feats.extend_from_slice(fmaps.frame(f));
             }
-            let fbuf =
-                GpuBuffer::from_slice(ctx, "corr fmaps", &feats, wgpu::BufferUsages::empty())?;
+            // The features: a storage buffer, or (TexRows32x8) a texture.
+            let features = if tex {
+                FeatureUpload::Texture(self.feature_texture(&feats, d / 4)?)
+            } else {
+                FeatureUpload::Buffer(GpuBuffer::from_slice(
+                    ctx,
+                    "corr fmaps",
+                    &feats,
+                    wgpu::BufferUsages::empty(),
+                )?)
+            };
             let ebuf = GpuBuffer::from_slice(
                 ctx,
                 "corr edges",
@@ -614,13 +832,16 @@ impl<'a> GpuCorr<'a> {
                 dispatch_size(p.div_ceil(by as usize) as u64, wy, self.max_wg())?,
                 dispatch_size(ne as u64, 1, self.max_wg())?,
             ];
-            let bg = self.volume.kernel.bind_group(
+            let bg = self.volume.kernel.bind_group_resources(
                 ctx,
                 &[
-                    vparams.buffer(),
-                    fbuf.buffer(),
-                    ebuf.buffer(),
-                    level_bufs[0].buffer(),
+                    KernelResource::Buffer(vparams.buffer()),
+                    match &features {
+                        FeatureUpload::Buffer(b) => KernelResource::Buffer(b.buffer()),
+                        FeatureUpload::Texture((_, view)) => KernelResource::Texture(view),
+                    },
+                    KernelResource::Buffer(ebuf.buffer()),
+                    KernelResource::Buffer(level_bufs[0].buffer()),
                 ],
             )?;
             let mut enc = self.encoder("corr volume");
@@ -850,6 +1071,7 @@ impl<'a> GpuCorr<'a> {
             edges,
             (p * c) as u64 * WORD_BYTES,
             (frame_words * 4) as u64 * WORD_BYTES,
+            u64::MAX,
             "alt output",
         )?;
         let timer = if profile {

@@ -1,7 +1,11 @@
 //! Compute pipelines with explicit bind-group layouts, and dispatch-size math.
 //!
 //! - Every kernel binds group 0 only, bindings `0..n`, each a uniform, a read-only storage or a
-//!   read-write storage buffer ([`BindingKind`]), visible to the compute stage. Layouts are
+//!   read-write storage buffer, or a sampled `texture_2d<f32>` read with `textureLoad`
+//!   ([`BindingKind`]), visible to the compute stage. Kernels with buffers only are bound with
+//!   [`ComputeKernel::bind_group`]; kernels with a texture with
+//!   [`ComputeKernel::bind_group_resources`] ([`KernelResource`]: a buffer or a texture view
+//!   per binding, checked against the declared kinds). Layouts are
 //!   explicit (never `layout: None` auto layouts), labelled `bgl:<name>`; pipeline layouts
 //!   `pl:<name>`; pipelines `cp:<name>`, where `<name>` is `file.wgsl:entry`.
 //! - 1D work of `n` items in workgroups of `wg` needs `ceil(n / wg)` workgroups
@@ -23,32 +27,74 @@ pub enum BindingKind {
     StorageRead,
     /// `var<storage, read_write>`.
     StorageReadWrite,
-    /// Anything else (textures, samplers, ...): not supported by [`ComputeKernel`]; only
-    /// reported by reflection.
+    /// `texture_2d<f32>` (not multisampled) read with `textureLoad`: layout sample type
+    /// `Float { filterable: false }` (so `Rgba32Float` views bind without the
+    /// `FLOAT32_FILTERABLE` feature), view dimension `D2`.
+    Texture2dFloat,
+    /// Anything else (samplers, storage textures, other texture types, ...): not supported by
+    /// [`ComputeKernel`]; only reported by reflection.
     Other,
 }
 
-/// A compute-stage buffer entry of a bind-group layout.
+impl BindingKind {
+    /// True for the buffer kinds (uniform and storage).
+    pub fn is_buffer(self) -> bool {
+        matches!(
+            self,
+            Self::Uniform | Self::StorageRead | Self::StorageReadWrite
+        )
+    }
+}
+
+/// What one binding of a bind group receives (see [`ComputeKernel::bind_group_resources`]).
+#[derive(Clone, Copy, Debug)]
+pub enum KernelResource<'a> {
+    /// A whole buffer, for [`BindingKind::Uniform`], [`BindingKind::StorageRead`] and
+    /// [`BindingKind::StorageReadWrite`].
+    Buffer(&'a wgpu::Buffer),
+    /// A texture view, for [`BindingKind::Texture2dFloat`].
+    Texture(&'a wgpu::TextureView),
+}
+
+impl KernelResource<'_> {
+    /// True when this resource can be bound where `kind` is declared.
+    pub fn fits(&self, kind: BindingKind) -> bool {
+        match self {
+            Self::Buffer(_) => kind.is_buffer(),
+            Self::Texture(_) => kind == BindingKind::Texture2dFloat,
+        }
+    }
+}
+
+/// A compute-stage entry of a bind-group layout (a buffer, or a 2D float texture).
 pub fn bgl_entry(binding: u32, kind: BindingKind) -> Result<wgpu::BindGroupLayoutEntry, GpuError> {
+    let buffer = |ty| wgpu::BindingType::Buffer {
+        ty,
+        has_dynamic_offset: false,
+        min_binding_size: None,
+    };
     let ty = match kind {
-        BindingKind::Uniform => wgpu::BufferBindingType::Uniform,
-        BindingKind::StorageRead => wgpu::BufferBindingType::Storage { read_only: true },
-        BindingKind::StorageReadWrite => wgpu::BufferBindingType::Storage { read_only: false },
+        BindingKind::Uniform => buffer(wgpu::BufferBindingType::Uniform),
+        BindingKind::StorageRead => buffer(wgpu::BufferBindingType::Storage { read_only: true }),
+        BindingKind::StorageReadWrite => {
+            buffer(wgpu::BufferBindingType::Storage { read_only: false })
+        }
+        BindingKind::Texture2dFloat => wgpu::BindingType::Texture {
+            sample_type: wgpu::TextureSampleType::Float { filterable: false },
+            view_dimension: wgpu::TextureViewDimension::D2,
+            multisampled: false,
+        },
         BindingKind::Other => {
             return Err(GpuError::Validation {
                 label: format!("binding {binding}"),
-                message: "only buffer bindings are supported".to_string(),
+                message: "only buffer and texture_2d<f32> bindings are supported".to_string(),
             });
         }
     };
     Ok(wgpu::BindGroupLayoutEntry {
         binding,
         visibility: wgpu::ShaderStages::COMPUTE,
-        ty: wgpu::BindingType::Buffer {
-            ty,
-            has_dynamic_offset: false,
-            min_binding_size: None,
-        },
+        ty,
         count: None,
     })
 }
@@ -200,20 +246,48 @@ impl ComputeKernel {
         &self.bindings
     }
 
-    /// A bind group with `buffers[i]` (whole buffer) at binding `i`.
+    /// A bind group with `buffers[i]` (whole buffer) at binding `i` (kernels whose bindings
+    /// are all buffers; see [`Self::bind_group_resources`] otherwise).
     pub fn bind_group(
         &self,
         ctx: &GpuContext,
         buffers: &[&wgpu::Buffer],
     ) -> Result<wgpu::BindGroup, GpuError> {
-        if buffers.len() != self.bindings.len() {
+        let resources: Vec<KernelResource<'_>> =
+            buffers.iter().map(|&b| KernelResource::Buffer(b)).collect();
+        self.bind_group_resources(ctx, &resources)
+    }
+
+    /// A bind group with `resources[i]` at binding `i`; each must fit the declared kind
+    /// (a buffer for a buffer binding, a texture view for [`BindingKind::Texture2dFloat`]).
+    pub fn bind_group_resources(
+        &self,
+        ctx: &GpuContext,
+        resources: &[KernelResource<'_>],
+    ) -> Result<wgpu::BindGroup, GpuError> {
+        if resources.len() != self.bindings.len() {
             return Err(GpuError::LengthMismatch {
                 label: format!("bind group of {}", self.name),
                 expected: self.bindings.len(),
-                got: buffers.len(),
+                got: resources.len(),
             });
         }
-        create_bind_group(ctx, &self.name, &self.bgl, buffers)
+        if let Some((i, (r, k))) = resources
+            .iter()
+            .zip(&self.bindings)
+            .enumerate()
+            .find(|(_, (r, k))| !r.fits(**k))
+        {
+            let got = match r {
+                KernelResource::Buffer(_) => "a buffer",
+                KernelResource::Texture(_) => "a texture view",
+            };
+            return Err(GpuError::Validation {
+                label: format!("bind group of {}", self.name),
+                message: format!("binding {i} is declared {k:?} but got {got}"),
+            });
+        }
+        create_bind_group_resources(ctx, &self.name, &self.bgl, resources)
     }
 
     /// Records one compute pass dispatching `workgroups` into `encoder`.
@@ -287,12 +361,28 @@ pub fn create_bind_group(
     bgl: &wgpu::BindGroupLayout,
     buffers: &[&wgpu::Buffer],
 ) -> Result<wgpu::BindGroup, GpuError> {
-    let entries: Vec<wgpu::BindGroupEntry<'_>> = buffers
+    let resources: Vec<KernelResource<'_>> =
+        buffers.iter().map(|&b| KernelResource::Buffer(b)).collect();
+    create_bind_group_resources(ctx, name, bgl, &resources)
+}
+
+/// A bind group labelled `bg:<name>` that binds `resources[i]` (a whole buffer or a texture
+/// view) at binding `i` of `bgl`.
+pub fn create_bind_group_resources(
+    ctx: &GpuContext,
+    name: &str,
+    bgl: &wgpu::BindGroupLayout,
+    resources: &[KernelResource<'_>],
+) -> Result<wgpu::BindGroup, GpuError> {
+    let entries: Vec<wgpu::BindGroupEntry<'_>> = resources
         .iter()
         .enumerate()
-        .map(|(i, b)| wgpu::BindGroupEntry {
+        .map(|(i, r)| wgpu::BindGroupEntry {
             binding: i as u32,
-            resource: b.as_entire_binding(),
+            resource: match r {
+                KernelResource::Buffer(b) => b.as_entire_binding(),
+                KernelResource::Texture(v) => wgpu::BindingResource::TextureView(v),
+            },
         })
         .collect();
     let label = format!("bg:{name}");
@@ -323,6 +413,146 @@ mod tests {
                 ..
             })
         ));
+    }
+
+    #[test]
+    fn bgl_entries_map_each_kind() {
+        let ty = |k| bgl_entry(3, k).map(|e| (e.binding, e.ty));
+        assert!(matches!(
+            ty(BindingKind::Uniform),
+            Ok((
+                3,
+                wgpu::BindingType::Buffer {
+                    ty: wgpu::BufferBindingType::Uniform,
+                    ..
+                }
+            ))
+        ));
+        assert!(matches!(
+            ty(BindingKind::StorageRead),
+            Ok((
+                3,
+                wgpu::BindingType::Buffer {
+                    ty: wgpu::BufferBindingType::Storage { read_only: true },
+                    ..
+                }
+            ))
+        ));
+        assert!(matches!(
+            ty(BindingKind::StorageReadWrite),
+            Ok((
+                3,
+                wgpu::BindingType::Buffer {
+                    ty: wgpu::BufferBindingType::Storage { read_only: false },
+                    ..
+                }
+            ))
+        ));
+        assert!(matches!(
+            ty(BindingKind::Texture2dFloat),
+            Ok((
+                3,
+                wgpu::BindingType::Texture {
+                    sample_type: wgpu::TextureSampleType::Float { filterable: false },
+                    view_dimension: wgpu::TextureViewDimension::D2,
+                    multisampled: false,
+                }
+            ))
+        ));
+        assert!(bgl_entry(3, BindingKind::Other).is_err());
+        assert!(BindingKind::StorageRead.is_buffer());
+        assert!(!BindingKind::Texture2dFloat.is_buffer());
+        assert!(!BindingKind::Other.is_buffer());
+    }
+
+    /// A kernel with a texture binding: the resources are checked against the declared
+    /// kinds, and a bound `rgba32float` texture reads back through `textureLoad`.
+    #[test]
+    fn texture_bindings_bind_and_read() {
+        use crate::gpu::GpuBuffer;
+        let Some(ctx) = crate::gpu::test_support::context_or_skip("texture_bindings_bind_and_read")
+        else {
+            return;
+        };
+        let src = "@group(0) @binding(0) var t: texture_2d<f32>;
+            @group(0) @binding(1) var<storage, read_write> o: array<vec4<f32>>;
+            @compute @workgroup_size(4)
+            fn main(@builtin(global_invocation_id) g: vec3<u32>) {
+                o[g.x] = textureLoad(t, vec2<u32>(g.x % 2u, g.x / 2u), 0);
+            }";
+        let module = ctx
+            .device
+            .create_shader_module(wgpu::ShaderModuleDescriptor {
+                label: Some("texture test"),
+                source: wgpu::ShaderSource::Wgsl(src.into()),
+            });
+        let kinds = [BindingKind::Texture2dFloat, BindingKind::StorageReadWrite];
+        let kernel =
+            ComputeKernel::new(&ctx, "texture test", &module, "main", &kinds, [4, 1, 1]).unwrap();
+        let texels: Vec<f32> = (0..16).map(|v| v as f32 * 0.5 - 3.0).collect();
+        let size = wgpu::Extent3d {
+            width: 2,
+            height: 2,
+            depth_or_array_layers: 1,
+        };
+        let texture = ctx.device.create_texture(&wgpu::TextureDescriptor {
+            label: Some("texture test"),
+            size,
+            mip_level_count: 1,
+            sample_count: 1,
+            dimension: wgpu::TextureDimension::D2,
+            format: wgpu::TextureFormat::Rgba32Float,
+            usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
+            view_formats: &[],
+        });
+        ctx.queue.write_texture(
+            wgpu::TexelCopyTextureInfo {
+                texture: &texture,
+                mip_level: 0,
+                origin: wgpu::Origin3d::ZERO,
+                aspect: wgpu::TextureAspect::All,
+            },
+            bytemuck::cast_slice(&texels),
+            wgpu::TexelCopyBufferLayout {
+                offset: 0,
+                bytes_per_row: Some(2 * 16),
+                rows_per_image: Some(2),
+            },
+            size,
+        );
+        let view = texture.create_view(&wgpu::TextureViewDescriptor::default());
+        let out = GpuBuffer::<f32>::zeroed(&ctx, "texture test out", 16).unwrap();
+        // Buffers only: binding 0 wants a texture view.
+        let err = kernel
+            .bind_group(&ctx, &[out.buffer(), out.buffer()])
+            .unwrap_err();
+        assert!(err.to_string().contains("binding 0"), "{err}");
+        // Swapped kinds and a wrong count.
+        let swapped = [
+            KernelResource::Buffer(out.buffer()),
+            KernelResource::Texture(&view),
+        ];
+        assert!(kernel.bind_group_resources(&ctx, &swapped).is_err());
+        assert!(matches!(
+            kernel.bind_group_resources(&ctx, &[KernelResource::Texture(&view)]),
+            Err(GpuError::LengthMismatch { .. })
+        ));
+        let bg = kernel
+            .bind_group_resources(
+                &ctx,
+                &[
+                    KernelResource::Texture(&view),
+                    KernelResource::Buffer(out.buffer()),
+                ],
+            )
+            .unwrap();
+        let mut encoder = ctx
+            .device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
+        kernel.encode(&mut encoder, &bg, [1, 1, 1], None);
+        ctx.queue.submit([encoder.finish()]);
+        // Texel (x, y) is texels[(2y + x) * 4..][..4]; invocation g reads (g % 2, g / 2).
+        assert_eq!(out.read(&ctx).unwrap(), texels);
     }
 
     #[test]

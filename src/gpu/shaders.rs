@@ -87,6 +87,9 @@ pub enum ShaderId {
     GeometryCheck,
     /// `corr_volume.wgsl`: register-blocked all-pairs correlation volume (f32 / packed f16).
     CorrVolume,
+    /// `corr_volume_tex.wgsl`: the volume for CPU adapters, features read through a texture
+    /// and shared across a subgroup (needs `wgpu::Features::SUBGROUP`).
+    CorrVolumeTex,
     /// `corr_pool.wgsl`: 2×2 average pooling of a correlation pyramid level.
     CorrPool,
     /// `corr_sample.wgsl`: bilinear window lookup of one pyramid level.
@@ -112,9 +115,10 @@ pub enum ShaderId {
 
 impl ShaderId {
     /// Every shader.
-    pub const ALL: [ShaderId; 12] = [
+    pub const ALL: [ShaderId; 13] = [
         Self::GeometryCheck,
         Self::CorrVolume,
+        Self::CorrVolumeTex,
         Self::CorrPool,
         Self::CorrSample,
         Self::CorrAlt,
@@ -132,6 +136,7 @@ impl ShaderId {
         match self {
             Self::GeometryCheck => "geometry_check.wgsl",
             Self::CorrVolume => "corr_volume.wgsl",
+            Self::CorrVolumeTex => "corr_volume_tex.wgsl",
             Self::CorrPool => "corr_pool.wgsl",
             Self::CorrSample => "corr_sample.wgsl",
             Self::CorrAlt => "corr_alt.wgsl",
@@ -148,6 +153,7 @@ impl ShaderId {
         match self {
             Self::GeometryCheck => include_str!("../../shaders/geometry_check.wgsl"),
             Self::CorrVolume => include_str!("../../shaders/corr_volume.wgsl"),
+            Self::CorrVolumeTex => include_str!("../../shaders/corr_volume_tex.wgsl"),
             Self::CorrPool => include_str!("../../shaders/corr_pool.wgsl"),
             Self::CorrSample => include_str!("../../shaders/corr_sample.wgsl"),
             Self::CorrAlt => include_str!("../../shaders/corr_alt.wgsl"),
@@ -165,7 +171,9 @@ impl ShaderId {
     pub fn preludes(&self) -> &'static [Prelude] {
         match self {
             Self::GeometryCheck => &[Prelude::Se3, Prelude::Proj],
-            Self::CorrVolume | Self::CorrPool | Self::CorrSample => &[Prelude::F16],
+            Self::CorrVolume | Self::CorrVolumeTex | Self::CorrPool | Self::CorrSample => {
+                &[Prelude::F16]
+            }
             Self::CorrAlt => &[],
             Self::BaLinearize | Self::BaSchur => &[Prelude::BaParams, Prelude::ReduceTree],
             Self::BaLinearizeSubgroup | Self::BaSchurSubgroup => {
@@ -297,6 +305,18 @@ pub fn entry_bindings(
                     BindingKind::StorageRead
                 }
             }
+            naga::AddressSpace::Handle => match module.types[var.ty].inner {
+                naga::TypeInner::Image {
+                    dim: naga::ImageDimension::D2,
+                    arrayed: false,
+                    class:
+                        naga::ImageClass::Sampled {
+                            kind: naga::ScalarKind::Float,
+                            multi: false,
+                        },
+                } => BindingKind::Texture2dFloat,
+                _ => BindingKind::Other,
+            },
             _ => BindingKind::Other,
         };
         out.push((binding.group, binding.binding, kind));
@@ -469,6 +489,27 @@ mod tests {
         assert_eq!(locate(&src, offset_of("b")).as_deref(), Some("one.wgsl:2"));
         assert_eq!(locate(&src, offset_of("d")).as_deref(), Some("two.wgsl:2"));
         assert_eq!(locate(&src, src.len() + 5), None);
+    }
+
+    #[test]
+    fn reflection_reports_texture_bindings() {
+        let src = "@group(0) @binding(0) var t: texture_2d<f32>;
+            @group(0) @binding(1) var u: texture_2d<u32>;
+            @group(0) @binding(2) var<storage, read_write> o: array<vec4<f32>>;
+            @compute @workgroup_size(1)
+            fn main() {
+                o[0] = textureLoad(t, vec2<u32>(0u, 0u), 0)
+                    + vec4<f32>(textureLoad(u, vec2<u32>(0u, 0u), 0));
+            }";
+        let (module, info) = validate_source("inline.wgsl", src).unwrap();
+        assert_eq!(
+            entry_bindings(&module, &info, "main").unwrap(),
+            vec![
+                (0, 0, BindingKind::Texture2dFloat),
+                (0, 1, BindingKind::Other),
+                (0, 2, BindingKind::StorageReadWrite),
+            ]
+        );
     }
 
     #[test]
