@@ -91,6 +91,32 @@ fn sim_mono_end_to_end() {
 }
 
 #[test]
+fn refill_retracks_non_keyframes_against_the_refined_map() {
+    let (with, _d1) = sim_run(SlamMode::Mono, 40);
+    let (without, _d2) = sim_run_with(SlamMode::Mono, 40, |c| c.system.refill = false);
+    let (a, b) = (with.accuracy.unwrap(), without.accuracy.unwrap());
+    println!(
+        "mono sim ATE (Sim3): refill {:.4} m, tracked poses kept {:.4} m; refill {:.3} s",
+        a.ate_rmse_m, b.ate_rmse_m, with.stages.refill
+    );
+    assert!(with.stages.refill > 0.0 && without.stages.refill == 0.0);
+    assert!(
+        a.ate_rmse_m < 0.7 * b.ate_rmse_m,
+        "refill {} m vs {} m",
+        a.ate_rmse_m,
+        b.ate_rmse_m
+    );
+    // A cap of zero pending frames turns it off as well.
+    let (capped, _d3) = sim_run_with(SlamMode::Mono, 40, |c| c.system.refill_max_pending = 0);
+    assert_eq!(capped.stages.refill, 0.0, "nothing waits");
+    assert_eq!(
+        capped.accuracy.unwrap().ate_rmse_m,
+        b.ate_rmse_m,
+        "no frame waits, so no pose changes"
+    );
+}
+
+#[test]
 fn backend_proximity_edges_are_added_and_keep_accuracy() {
     // Small motion thresholds give many keyframes, so non-neighbour pairs exist.
     let (s, _dir) = sim_run_with(SlamMode::Rgbd, 48, |c| {

@@ -18,9 +18,19 @@
 //!    The oldest keyframe of the window is fixed (the gauge).
 //! 5. **Backend** at the end: the same over all keyframes (on-the-fly correlation only), the
 //!    first keyframe fixed.
-//! 6. **Every frame's pose**: a non-keyframe keeps its tracked pose relative to its reference
-//!    keyframe, `cam_from_world = cam_from_ref · ref_from_world`, so it follows the
-//!    keyframe's refined pose (the trajectory filler).
+//! 6. **Every frame's pose**: a non-keyframe's pose is relative to its reference keyframe,
+//!    `cam_from_world = cam_from_ref · ref_from_world`, so it follows the keyframe's refined
+//!    pose. With [`SystemTuning::refill`] (default) `cam_from_ref` is tracked once more when
+//!    the map around the reference is refined: when the next keyframe's frontend has run (the
+//!    newest frames after the backend), as DROID-SLAM's trajectory filler re-tracks every
+//!    frame against the final map. Tracking-time depths are poor early on and in mono (sim
+//!    mono, 100 frames: 36.3 → 8.9 mm); the frames wait with their data, at most
+//!    [`SystemTuning::refill_max_pending`].
+//!
+//! ## Depth time offset
+//! TUM's Kinect depth is captured up to 20 ms away from its image; with
+//! [`SystemTuning::depth_time_sync`] the depth map is moved to the image time
+//! ([`warp_depth`]) with the constant-velocity motion (off by default: no measured gain).
 //!
 //! ## Backends
 //! On the CPU backend every BA is [`crate::ba::solve`] (f64) and every correlation lookup
@@ -160,6 +170,16 @@ pub struct SystemTuning {
     pub max_lost_frames: usize,
     /// Huber threshold of every BA, grid pixels (default [`DEFAULT_HUBER_PX`]).
     pub huber_px: f64,
+    /// Re-track every non-keyframe against its reference keyframe once the map around it is
+    /// refined (DROID-SLAM's trajectory filler re-tracks every frame against the final map),
+    /// instead of keeping the pose tracked against the keyframe as it was then (default true).
+    /// The frames after keyframe `k − 1` are re-tracked when keyframe `k`'s frontend has run
+    /// (the newest at the end, after the backend); their data is kept until then, at most
+    /// [`Self::refill_max_pending`] frames (older ones keep their tracked pose).
+    pub refill: bool,
+    /// Most frames waiting for [`Self::refill`] (default [`DEFAULT_REFILL_MAX_PENDING`]):
+    /// about 0.9 MB each at 320 x 240 with D = 128.
+    pub refill_max_pending: usize,
     /// RGB-D: move each depth map from its own capture time to its image's
     /// ([`Frame::depth_tstamp_secs`]) with the constant-velocity motion ([`warp_depth`]).
     /// Default false: on TUM fr1/rpy (depth 7.3 ms after the image on average) it changed
@@ -189,6 +209,8 @@ pub const DEFAULT_BACKEND_ITERS: usize = 6;
 pub const DEFAULT_MIN_TRACKED_FRACTION: f64 = 0.05;
 /// Default confident weight.
 pub const DEFAULT_CONFIDENT_WEIGHT: f32 = 0.1;
+/// Default cap on the frames waiting for the refill.
+pub const DEFAULT_REFILL_MAX_PENDING: usize = 32;
 /// Default lost frames in a row before the run stops.
 pub const DEFAULT_MAX_LOST_FRAMES: usize = 10;
 /// [`Slam::backend_name`] on the GPU (the name `summary.json` reports).
@@ -250,6 +272,8 @@ impl Default for SystemTuning {
             max_lost_frames: DEFAULT_MAX_LOST_FRAMES,
             huber_px: DEFAULT_HUBER_PX,
             depth_time_sync: false,
+            refill: true,
+            refill_max_pending: DEFAULT_REFILL_MAX_PENDING,
             operator: ClassicalConfig::default(),
         }
     }
@@ -268,6 +292,8 @@ pub struct StageSecs {
     pub backend: f64,
     /// Depth prior (network or simulated model and scale recovery; prior mode).
     pub prior: f64,
+    /// Re-tracking non-keyframes against the refined map ([`SystemTuning::refill`]).
+    pub refill: f64,
 }
 
 /// One processed frame.
@@ -304,21 +330,25 @@ struct Keyframe {
     frozen: bool,
 }
 
-impl Keyframe {
+impl FrameData {
     fn memory_bytes(&self) -> usize {
-        let d = &self.data;
         let luma = |l: &Luma| l.data.len() * std::mem::size_of::<f32>();
         let feats = |f: &FeatureMap| f.data.len() * std::mem::size_of::<f32>();
-        luma(&d.luma)
-            + feats(&d.features)
-            + d.right.as_ref().map_or(0, |(l, f)| luma(l) + feats(f))
-            + d.sensor_disp.as_ref().map_or(0, |v| v.len() * 8)
-            + d.context
+        luma(&self.luma)
+            + feats(&self.features)
+            + self.right.as_ref().map_or(0, |(l, f)| luma(l) + feats(f))
+            + self.sensor_disp.as_ref().map_or(0, |v| v.len() * 8)
+            + self
+                .context
                 .as_ref()
                 .map_or(0, crate::net::ContextMaps::memory_bytes)
-            + d.color.as_raw().len()
-            + self.disp.len() * 8
-            + self.known.len()
+            + self.color.as_raw().len()
+    }
+}
+
+impl Keyframe {
+    fn memory_bytes(&self) -> usize {
+        self.data.memory_bytes() + self.disp.len() * 8 + self.known.len()
     }
 
     /// Drops everything a BA needs but the pose and depths.
@@ -375,6 +405,8 @@ pub struct Slam {
     records: Vec<FrameRecord>,
     last_cam_from_world: Option<Se3>,
     velocity: Se3,
+    /// Non-keyframes waiting to be re-tracked: (record index, their data).
+    pending: std::collections::VecDeque<(usize, FrameData)>,
     /// The time `velocity` spans (between the last two tracked frames), seconds.
     velocity_dt_secs: Option<f64>,
     lost_in_row: usize,
@@ -470,6 +502,7 @@ impl Slam {
             records: Vec::new(),
             last_cam_from_world: None,
             velocity: Se3::IDENTITY,
+            pending: std::collections::VecDeque::new(),
             velocity_dt_secs: None,
             lost_in_row: 0,
             stages: StageSecs::default(),
@@ -630,7 +663,8 @@ impl Slam {
         self.keyframes.len()
     }
 
-    /// Bytes the keyframes hold (images, features, depths). Only the newest `video.buffer`
+    /// Bytes the keyframes hold (images, features, depths), plus the frames waiting for the
+    /// refill (at most [`SystemTuning::refill_max_pending`]). Only the newest `video.buffer`
     /// keyframes keep images and features, so this grows by a few KiB per keyframe beyond
     /// the buffer (pose, depths and a thumbnail for the point cloud).
     pub fn memory_bytes(&self) -> usize {
@@ -638,6 +672,11 @@ impl Slam {
             .iter()
             .map(Keyframe::memory_bytes)
             .sum::<usize>()
+            + self
+                .pending
+                .iter()
+                .map(|(_, d)| d.memory_bytes())
+                .sum::<usize>()
             + self.records.len() * std::mem::size_of::<FrameRecord>()
     }
 
@@ -869,6 +908,7 @@ impl Slam {
             self.stages.frontend += secs_since(t);
             // The newest keyframe moved in the frontend: continue from there.
             self.last_cam_from_world = Some(self.keyframes[k].cam_from_world);
+            self.refill_pending()?;
         } else {
             self.records.push(FrameRecord {
                 tstamp_secs: frame.tstamp_secs,
@@ -876,7 +916,42 @@ impl Slam {
                 cam_from_ref: pose * ref_pose.inverse(),
                 lost,
             });
+            if self.tuning.refill && !lost && self.tuning.refill_max_pending > 0 {
+                if self.pending.len() >= self.tuning.refill_max_pending {
+                    self.pending.pop_front();
+                }
+                self.pending.push_back((self.records.len() - 1, data));
+            }
         }
+        Ok(())
+    }
+
+    /// Re-tracks the waiting non-keyframes against their reference keyframes as they are now
+    /// ([`SystemTuning::refill`]); a frame whose re-tracking fails or is not confident keeps its
+    /// tracked pose.
+    fn refill_pending(&mut self) -> Result<(), SlamError> {
+        if self.pending.is_empty() {
+            return Ok(());
+        }
+        let t = Instant::now();
+        let pending = std::mem::take(&mut self.pending);
+        let mut updated = 0usize;
+        for (idx, data) in &pending {
+            let rec = &self.records[*idx];
+            let r = rec.reference;
+            if self.keyframes[r].frozen {
+                continue;
+            }
+            let kf_pose = self.keyframes[r].cam_from_world;
+            let start = rec.cam_from_ref * kf_pose;
+            let (pose, _, tracked, ok) = self.track_against(r, data, start)?;
+            if ok && tracked >= self.tuning.min_tracked_fraction {
+                self.records[*idx].cam_from_ref = pose * kf_pose.inverse();
+                updated += 1;
+            }
+        }
+        tracing::debug!(frames = pending.len(), updated, "refill");
+        self.stages.refill += secs_since(t);
         Ok(())
     }
 
@@ -1410,17 +1485,23 @@ impl Slam {
                 kf.disp
                     .copy_from_slice(&problem.disps[a * hw..(a + 1) * hw]);
             }
-            // Depths are now estimated by BA wherever an edge saw them, so every cell takes
-            // part in tracking from now on: in RGB-D mode too, where the cells without a
-            // sensor value (holes, and the depth edges `grid_disp` leaves out) carry much of
-            // the texture (TUM fr1/rpy rgbd: 41.6 mm with them left out, 23.8 mm with them
-            // in). Prior mode's robust scale fit still reads only the cells its depth map
-            // covered ([`Self::carried_disp`]).
-            for a in 0..m {
-                self.keyframes[start + a]
-                    .known
-                    .iter_mut()
-                    .for_each(|k| *k = true);
+            // Depths are now estimated by BA wherever an edge saw them with some confidence,
+            // so those cells take part in tracking from now on: in RGB-D mode too, where the
+            // cells without a sensor value (holes, and the depth edges `grid_disp` leaves out)
+            // carry much of the texture (TUM fr1/rpy rgbd: 41.6 mm with them left out). A cell
+            // no edge saw keeps its filled-in guess and stays unknown, except in mono, where
+            // every cell joins (measured: sim 40 frames 160x120, prior 11.6 → 2.3 mm and rgbd
+            // 4.5 → 2.7 mm with the rule; sim demo stereo 5.0 → 3.3 mm; TUM fr1/rpy mono
+            // 26.3 → 39.0 mm with it, so mono keeps all cells). Prior mode's robust scale fit
+            // still reads only the cells its depth map covered ([`Self::carried_disp`]).
+            let all_cells = self.mode == SlamMode::Mono;
+            for (e, edge) in edges.iter().enumerate() {
+                let kf = &mut self.keyframes[start + edge.source];
+                for (k, known) in kf.known.iter_mut().enumerate() {
+                    if all_cells || out.weight[2 * (e * hw + k)] > self.tuning.confident_weight {
+                        *known = true;
+                    }
+                }
             }
         }
         Ok(())
@@ -1518,6 +1599,7 @@ impl Slam {
             )?;
         }
         self.stages.backend += secs_since(t);
+        self.refill_pending()?;
         let mut trajectory = Trajectory::new();
         let mut lost_frames = Vec::new();
         let mut last_stamp = f64::NEG_INFINITY;

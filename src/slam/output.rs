@@ -334,12 +334,13 @@ impl RunSummary {
             self.wall_s
         );
         s += &format!(
-            "stages [s]: input {:.2}, features {:.2}, tracking {:.2}, frontend {:.2}, backend {:.2}\n",
+            "stages [s]: input {:.2}, features {:.2}, tracking {:.2}, frontend {:.2}, backend {:.2}, refill {:.2}\n",
             self.input_s,
             self.stages.features,
             self.stages.tracking,
             self.stages.frontend,
-            self.stages.backend
+            self.stages.backend,
+            self.stages.refill
         );
         s += &format!(
             "backend {}{}\n",
