@@ -97,8 +97,6 @@ pub const TEX_BCAST_LANES: u32 = 8;
 /// Default workgroup of [`VolumeKernelKind::TexRows32x8`], the fastest measured on lavapipe
 /// (`[8, 1]`, `[16, 1]`, `[32, 1]` within noise; 16 kept).
 pub const DEFAULT_TEX_VOLUME_WORKGROUP: [u32; 2] = [16, 1];
-/// Texel size of the `rgba32float` feature texture, bytes.
-const TEXEL_BYTES: u32 = 16;
 /// Keep in sync with `CORR_POOL_WG_SIZE` in `shaders/corr_pool.wgsl`.
 const POOL_WG_SIZE: u32 = 64;
 /// Keep in sync with `CORR_SAMPLE_WG_SIZE` in `shaders/corr_sample.wgsl`.
@@ -654,39 +652,9 @@ impl<'a> GpuCorr<'a> {
         }
         let mut texels = feats.to_vec();
         texels.resize(width * height * 4, 0.0);
-        let size = wgpu::Extent3d {
-            width: width as u32,
-            height: height as u32,
-            depth_or_array_layers: 1,
-        };
         let label = "corr feature texture";
         let texture = ctx.scoped(label, || {
-            let texture = ctx.device.create_texture(&wgpu::TextureDescriptor {
-                label: Some(label),
-                size,
-                mip_level_count: 1,
-                sample_count: 1,
-                dimension: wgpu::TextureDimension::D2,
-                format: wgpu::TextureFormat::Rgba32Float,
-                usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
-                view_formats: &[],
-            });
-            ctx.queue.write_texture(
-                wgpu::TexelCopyTextureInfo {
-                    texture: &texture,
-                    mip_level: 0,
-                    origin: wgpu::Origin3d::ZERO,
-                    aspect: wgpu::TextureAspect::All,
-                },
-                bytemuck::cast_slice(&texels),
-                wgpu::TexelCopyBufferLayout {
-                    offset: 0,
-                    bytes_per_row: Some(width as u32 * TEXEL_BYTES),
-                    rows_per_image: Some(height as u32),
-                },
-                size,
-            );
-            texture
+            crate::gpu::pipeline::rgba32f_texture(ctx, label, width as u32, height as u32, &texels)
         })?;
         let view = texture.create_view(&wgpu::TextureViewDescriptor::default());
         Ok((texture, view))

@@ -354,6 +354,53 @@ impl ComputeKernel {
     }
 }
 
+/// A `width x height` `rgba32float` 2D texture (one mip, `TEXTURE_BINDING | COPY_DST`) holding
+/// `texels` (row-major, 4 floats per texel, exactly `width · height · 4` values), uploaded now.
+/// Validation errors surface through the caller's [`GpuContext::scoped`].
+pub fn rgba32f_texture(
+    ctx: &GpuContext,
+    label: &str,
+    width: u32,
+    height: u32,
+    texels: &[f32],
+) -> wgpu::Texture {
+    debug_assert_eq!(texels.len(), width as usize * height as usize * 4);
+    let size = wgpu::Extent3d {
+        width,
+        height,
+        depth_or_array_layers: 1,
+    };
+    let texture = ctx.device.create_texture(&wgpu::TextureDescriptor {
+        label: Some(label),
+        size,
+        mip_level_count: 1,
+        sample_count: 1,
+        dimension: wgpu::TextureDimension::D2,
+        format: wgpu::TextureFormat::Rgba32Float,
+        usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
+        view_formats: &[],
+    });
+    ctx.queue.write_texture(
+        wgpu::TexelCopyTextureInfo {
+            texture: &texture,
+            mip_level: 0,
+            origin: wgpu::Origin3d::ZERO,
+            aspect: wgpu::TextureAspect::All,
+        },
+        bytemuck::cast_slice(texels),
+        wgpu::TexelCopyBufferLayout {
+            offset: 0,
+            bytes_per_row: Some(width * RGBA32F_TEXEL_BYTES),
+            rows_per_image: Some(height),
+        },
+        size,
+    );
+    texture
+}
+
+/// Bytes of one `rgba32float` texel.
+pub const RGBA32F_TEXEL_BYTES: u32 = 16;
+
 /// A bind group labelled `bg:<name>` that binds `buffers[i]` whole at binding `i` of `bgl`.
 pub fn create_bind_group(
     ctx: &GpuContext,
@@ -490,36 +537,7 @@ mod tests {
         let kernel =
             ComputeKernel::new(&ctx, "texture test", &module, "main", &kinds, [4, 1, 1]).unwrap();
         let texels: Vec<f32> = (0..16).map(|v| v as f32 * 0.5 - 3.0).collect();
-        let size = wgpu::Extent3d {
-            width: 2,
-            height: 2,
-            depth_or_array_layers: 1,
-        };
-        let texture = ctx.device.create_texture(&wgpu::TextureDescriptor {
-            label: Some("texture test"),
-            size,
-            mip_level_count: 1,
-            sample_count: 1,
-            dimension: wgpu::TextureDimension::D2,
-            format: wgpu::TextureFormat::Rgba32Float,
-            usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
-            view_formats: &[],
-        });
-        ctx.queue.write_texture(
-            wgpu::TexelCopyTextureInfo {
-                texture: &texture,
-                mip_level: 0,
-                origin: wgpu::Origin3d::ZERO,
-                aspect: wgpu::TextureAspect::All,
-            },
-            bytemuck::cast_slice(&texels),
-            wgpu::TexelCopyBufferLayout {
-                offset: 0,
-                bytes_per_row: Some(2 * 16),
-                rows_per_image: Some(2),
-            },
-            size,
-        );
+        let texture = rgba32f_texture(&ctx, "texture test", 2, 2, &texels);
         let view = texture.create_view(&wgpu::TextureViewDescriptor::default());
         let out = GpuBuffer::<f32>::zeroed(&ctx, "texture test out", 16).unwrap();
         // Buffers only: binding 0 wants a texture view.

@@ -128,6 +128,7 @@ const SUM_LANES: usize = 8;
 /// `Σ_k f(k)` for `k < n`, both components, with [`SUM_LANES`] partial sums (a fixed order:
 /// deterministic).
 #[inline(always)]
+#[allow(clippy::needless_range_loop)] // `l` indexes two accumulators and the sample
 fn lane_sums(n: usize, f: impl Fn(usize) -> [f32; 2]) -> [f32; 2] {
     let mut acc = [[0.0f32; SUM_LANES]; 2];
     let full = n - n % SUM_LANES;
