@@ -10,7 +10,7 @@
 //!   window (see [`super`] for the order of the channels and the gradient convention). An
 //!   interior window (no cell outside the map) reads the level row in place; a border window
 //!   first gathers the cells into a zero-padded grid. Pixels run in parallel in tasks of
-//!   consecutive pixels; within a task the cells of the pixel [`LOOKUP_PREFETCH_PIXELS`] ahead
+//!   consecutive pixels; within a task the cells of the pixel `LOOKUP_PREFETCH_PIXELS` ahead
 //!   are software-prefetched (the volume rows are scattered, so the lookup is bound by memory
 //!   latency), and the default radius gets a fixed-size, vectorised interpolation. Every path
 //!   evaluates the same expressions in the same order, so all give the same bits (tested).
@@ -476,7 +476,7 @@ fn pool_level(src: &CorrLevel, dst: &mut CorrLevel) {
 }
 
 /// Average-pools one `[h, w, d]` map into `levels` maps `[h >> k, w >> k, d]` (2×2 cascade
-/// with floor sizes, the same arithmetic order as [`pool_level`]).
+/// with floor sizes, the same arithmetic order as `pool_level`).
 pub fn pool_fmap(fmap: &[f32], h: usize, w: usize, d: usize, levels: usize) -> Vec<Vec<f32>> {
     let mut out: Vec<Vec<f32>> = Vec::with_capacity(levels);
     out.push(fmap.to_vec());

@@ -45,7 +45,7 @@
 //! [`cpu::CpuCorr`] (faer GEMM, rayon pooling and lookup; production, not only an oracle) and
 //! [`gpu::GpuCorr`] (WGSL kernels; batches of edges split so that no binding exceeds the
 //! device's storage-binding limit; optional f16 volume storage) implement [`CorrBackend`];
-//! [`reference`] is a naive f64 twin for tests. [`memory`] gives bytes per edge for each
+//! [`reference`](mod@reference) is a naive f64 twin for tests. [`memory`] gives bytes per edge for each
 //! variant and picks one under a budget.
 
 pub mod bench;

@@ -1,9 +1,9 @@
 //! Trajectory evaluation that agrees with evo (`evo_ape` / `evo_rpe`, evo 1.38) to 1e-6.
 //!
 //! Pipeline of [`evaluate`] (reference = ground truth, poses `world_from_cam`):
-//! 1. [`associate`]: match timestamps (nearest within `max_diff_secs`, estimate stamps shifted
+//! 1. [`associate`](mod@associate): match timestamps (nearest within `max_diff_secs`, estimate stamps shifted
 //!    by `offset_secs`), exactly as evo's `associate_trajectories`.
-//! 2. [`align`]: Umeyama on the matched positions gives `ref_from_est` (identity, SE(3) or
+//! 2. [`align`](mod@align): Umeyama on the matched positions gives `ref_from_est` (identity, SE(3) or
 //!    Sim(3)); it is applied to the estimate, the scale acting on positions only.
 //! 3. [`metrics`]: APE translation (ATE, m) and rotation (deg) on the aligned estimate; RPE
 //!    translation (m) and rotation (deg) over `rpe_delta_frames`, also on the aligned
@@ -218,7 +218,7 @@ impl EvalReport {
 }
 
 /// Matched pose lists `(reference, estimate)` for the `(reference, estimate)` index pairs of
-/// [`associate`].
+/// [`associate`](fn@associate).
 pub fn matched_poses(
     reference: &Trajectory,
     estimate: &Trajectory,

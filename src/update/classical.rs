@@ -198,7 +198,8 @@ impl UpdateOperator for ClassicalOperator {
         "classical"
     }
 
-    /// [`corr_peak`] stops at the first level with an interior maximum.
+    /// The peak search (module docs, step 1) stops at the first level with an interior
+    /// maximum.
     fn alt_levels(&self) -> AltLevels {
         AltLevels::UntilInteriorPeak
     }
