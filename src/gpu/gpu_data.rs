@@ -271,6 +271,22 @@ pub fn layouts() -> Vec<MirrorLayout> {
             }),
         },
         MirrorLayout {
+            wgsl_name: "CorrVolumeParams",
+            file: "corr_volume_tex.wgsl",
+            size: std::mem::size_of::<CorrVolumeParams>(),
+            align: std::mem::align_of::<CorrVolumeParams>(),
+            fields: field_offsets!(CorrVolumeParams {
+                edges,
+                pixels,
+                dim4,
+                row_words,
+                scale,
+                pad0,
+                pad1,
+                pad2
+            }),
+        },
+        MirrorLayout {
             wgsl_name: "CorrPoolParams",
             file: "corr_pool.wgsl",
             size: std::mem::size_of::<CorrPoolParams>(),
@@ -368,7 +384,8 @@ pub struct MirrorLayout {
 /// Uniform params of `shaders/corr_volume.wgsl` (both entry points). Scalars only, so the
 /// WGSL alignment is 4; the size is a multiple of 16 for the uniform binding.
 ///
-/// Keep in sync with `shaders/corr_volume.wgsl` (`struct CorrVolumeParams`).
+/// Keep in sync with `shaders/corr_volume.wgsl` and `shaders/corr_volume_tex.wgsl`
+/// (`struct CorrVolumeParams`; both copies are checked by `tests/struct_layout.rs`).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
 pub struct CorrVolumeParams {
