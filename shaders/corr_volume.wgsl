@@ -9,22 +9,7 @@
 // stores packed f16 pairs (pack_f16x2: cols 2m, 2m + 1) at row·row_words + m, with
 // row_words = ceil(P / 2).
 
-// Keep in sync with src/gpu/gpu_data.rs (CorrVolumeParams).
-struct CorrVolumeParams {
-    // Edges in this chunk E.
-    edges: u32,
-    // Pixels per frame P = H · W.
-    pixels: u32,
-    // D / 4 (vec4 words per feature vector).
-    dim4: u32,
-    // Output words per volume row (P for f32, ceil(P / 2) for packed f16).
-    row_words: u32,
-    // 1 / sqrt(D).
-    scale: f32,
-    pad0: u32,
-    pad1: u32,
-    pad2: u32,
-}
+// CorrVolumeParams: shaders/common/corr_volume_params.wgsl.
 
 // Workgroup shape (the tile is WG_X · 4 columns × WG_Y · 4 rows); set by the host
 // (GpuCorrOptions::workgroup).

@@ -27,22 +27,7 @@
 // `corr_volume_tex_f16`: packed f16 pairs at row·row_words + col/2). The sums are those of
 // corr_volume, in the same order (c + a * B per vec4 step).
 
-// Keep in sync with src/gpu/gpu_data.rs (CorrVolumeParams) and shaders/corr_volume.wgsl.
-struct CorrVolumeParams {
-    // Edges in this chunk E.
-    edges: u32,
-    // Pixels per frame P = H · W.
-    pixels: u32,
-    // D / 4 (vec4 texels per feature vector).
-    dim4: u32,
-    // Output words per volume row (P for f32, ceil(P / 2) for packed f16).
-    row_words: u32,
-    // 1 / sqrt(D).
-    scale: f32,
-    pad0: u32,
-    pad1: u32,
-    pad2: u32,
-}
+// CorrVolumeParams: shaders/common/corr_volume_params.wgsl.
 
 // Workgroup shape: WG_X a multiple of 8, WG_Y = 1 (set by the host).
 override WG_X: u32 = 16u;

@@ -20,6 +20,17 @@ fn sim_run_with(
     frames: usize,
     tweak: impl FnOnce(&mut SlamConfig),
 ) -> (densa::slam::output::RunSummary, tempfile::TempDir) {
+    sim_run_full(mode, frames, tweak, None)
+}
+
+/// A CPU run on the 160x120 sim sequence with a configuration tweak and, for prior mode,
+/// the depth prior.
+fn sim_run_full(
+    mode: SlamMode,
+    frames: usize,
+    tweak: impl FnOnce(&mut SlamConfig),
+    prior: Option<densa::prior::PriorSpec>,
+) -> (densa::slam::output::RunSummary, tempfile::TempDir) {
     let dataset = common::sim_dataset(
         SimConfig {
             width: 160,
@@ -32,7 +43,10 @@ fn sim_run_with(
     let mut config = common::sim_slam_config();
     tweak(&mut config);
     let dir = tempfile::tempdir().unwrap();
-    let options = common::run_options(mode, config, dir.path(), "cpu");
+    let options = RunOptions {
+        prior,
+        ..common::run_options(mode, config, dir.path(), "cpu")
+    };
     let (summary, _) = run_dataset(&dataset, &options, |_| {}).unwrap();
     (summary, dir)
 }
@@ -148,27 +162,16 @@ fn sim_run_prior(
     method: densa::prior::ScaleMethod,
     frames: usize,
 ) -> (densa::slam::output::RunSummary, tempfile::TempDir) {
-    let dataset = common::sim_dataset(
-        SimConfig {
-            width: 160,
-            height: 120,
-            frames,
-            ..SimConfig::default()
-        },
-        false,
-    );
-    let mut config = common::sim_slam_config();
-    config.prior.method = method;
-    let dir = tempfile::tempdir().unwrap();
-    let options = RunOptions {
-        prior: Some(densa::prior::PriorSpec {
-            depth_model: densa::prior::ModelSpec::Simulated { seed: 1 },
-            metric_model: None,
-        }),
-        ..common::run_options(SlamMode::Prior, config, dir.path(), "cpu")
+    let prior = densa::prior::PriorSpec {
+        depth_model: densa::prior::ModelSpec::Simulated { seed: 1 },
+        metric_model: None,
     };
-    let (summary, _) = run_dataset(&dataset, &options, |_| {}).unwrap();
-    (summary, dir)
+    sim_run_full(
+        SlamMode::Prior,
+        frames,
+        |c| c.prior.method = method,
+        Some(prior),
+    )
 }
 
 /// Prior mode with the simulated relative model (scale/shift/distortion/noise/holes) and

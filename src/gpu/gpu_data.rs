@@ -256,23 +256,7 @@ pub fn layouts() -> Vec<MirrorLayout> {
         },
         MirrorLayout {
             wgsl_name: "CorrVolumeParams",
-            file: "corr_volume.wgsl",
-            size: std::mem::size_of::<CorrVolumeParams>(),
-            align: std::mem::align_of::<CorrVolumeParams>(),
-            fields: field_offsets!(CorrVolumeParams {
-                edges,
-                pixels,
-                dim4,
-                row_words,
-                scale,
-                pad0,
-                pad1,
-                pad2
-            }),
-        },
-        MirrorLayout {
-            wgsl_name: "CorrVolumeParams",
-            file: "corr_volume_tex.wgsl",
+            file: "common/corr_volume_params.wgsl",
             size: std::mem::size_of::<CorrVolumeParams>(),
             align: std::mem::align_of::<CorrVolumeParams>(),
             fields: field_offsets!(CorrVolumeParams {
@@ -381,11 +365,11 @@ pub struct MirrorLayout {
     pub fields: FieldOffsets,
 }
 
-/// Uniform params of `shaders/corr_volume.wgsl` (both entry points). Scalars only, so the
+/// Uniform params of the volume kernels (`corr_volume*.wgsl`, every entry point). Scalars only, so the
 /// WGSL alignment is 4; the size is a multiple of 16 for the uniform binding.
 ///
-/// Keep in sync with `shaders/corr_volume.wgsl` and `shaders/corr_volume_tex.wgsl`
-/// (`struct CorrVolumeParams`; both copies are checked by `tests/struct_layout.rs`).
+/// Keep in sync with `shaders/common/corr_volume_params.wgsl` (`struct CorrVolumeParams`, the
+/// prelude of `corr_volume.wgsl` and `corr_volume_tex.wgsl`).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, Default, PartialEq, Pod, Zeroable)]
 pub struct CorrVolumeParams {

@@ -42,17 +42,20 @@ pub enum Prelude {
     /// `common/reduce_subgroup.wgsl`: the same sums through `subgroupAdd` (needs
     /// `wgpu::Features::SUBGROUP`).
     ReduceSubgroup,
+    /// `common/corr_volume_params.wgsl`: the volume kernels' uniform parameters.
+    CorrVolumeParams,
 }
 
 impl Prelude {
     /// Every prelude.
-    pub const ALL: [Prelude; 6] = [
+    pub const ALL: [Prelude; 7] = [
         Self::Se3,
         Self::Proj,
         Self::F16,
         Self::BaParams,
         Self::ReduceTree,
         Self::ReduceSubgroup,
+        Self::CorrVolumeParams,
     ];
 
     /// File name relative to `shaders/`.
@@ -64,6 +67,7 @@ impl Prelude {
             Self::BaParams => "common/ba_params.wgsl",
             Self::ReduceTree => "common/reduce_tree.wgsl",
             Self::ReduceSubgroup => "common/reduce_subgroup.wgsl",
+            Self::CorrVolumeParams => "common/corr_volume_params.wgsl",
         }
     }
 
@@ -76,6 +80,9 @@ impl Prelude {
             Self::BaParams => include_str!("../../shaders/common/ba_params.wgsl"),
             Self::ReduceTree => include_str!("../../shaders/common/reduce_tree.wgsl"),
             Self::ReduceSubgroup => include_str!("../../shaders/common/reduce_subgroup.wgsl"),
+            Self::CorrVolumeParams => {
+                include_str!("../../shaders/common/corr_volume_params.wgsl")
+            }
         }
     }
 }
@@ -171,9 +178,8 @@ impl ShaderId {
     pub fn preludes(&self) -> &'static [Prelude] {
         match self {
             Self::GeometryCheck => &[Prelude::Se3, Prelude::Proj],
-            Self::CorrVolume | Self::CorrVolumeTex | Self::CorrPool | Self::CorrSample => {
-                &[Prelude::F16]
-            }
+            Self::CorrVolume | Self::CorrVolumeTex => &[Prelude::F16, Prelude::CorrVolumeParams],
+            Self::CorrPool | Self::CorrSample => &[Prelude::F16],
             Self::CorrAlt => &[],
             Self::BaLinearize | Self::BaSchur => &[Prelude::BaParams, Prelude::ReduceTree],
             Self::BaLinearizeSubgroup | Self::BaSchurSubgroup => {
