@@ -5,8 +5,11 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 . scripts/test-env.sh
+# Build the tests first: that also builds target/debug/densa (the CLI tests run it) with the
+# test build's features, so `info` below does not build the dependencies a second time.
+cargo test --no-run --quiet
 # Show the adapter and ONNX Runtime the tests will use (the GPU tests run on it).
-cargo run --quiet -- info 2>/dev/null | grep -E "^(densa|backend|GPU adapter|ONNX)" || true
+target/debug/densa info 2>/dev/null | grep -E "^(densa|backend|GPU adapter|ONNX)" || true
 if cargo nextest --version >/dev/null 2>&1; then
   cargo nextest run --no-fail-fast "$@"
   cargo test --doc --quiet
