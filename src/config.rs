@@ -218,6 +218,11 @@ pub struct InputConfig {
     /// Undistort the images with the dataset's distortion model before anything else
     /// (default false; the TUM preset sets it; EuRoC is always rectified).
     pub undistort: bool,
+    /// Rolling-shutter readout time of the camera (first to last row), seconds; 0 (default) is
+    /// a global shutter. With a readout the system rectifies each frame to a global-shutter
+    /// image at its timestamp, rotation only ([`crate::slam::rolling_shutter`]). The TUM
+    /// preset sets [`TUM_READOUT_S`].
+    pub readout_s: f64,
 }
 
 impl Default for InputConfig {
@@ -232,6 +237,7 @@ impl Default for InputConfig {
             stride: 1,
             max_frames: None,
             undistort: false,
+            readout_s: 0.0,
         }
     }
 }
@@ -256,6 +262,7 @@ impl InputConfig {
             stride: self.stride,
             max_frames: self.max_frames,
             undistort: self.undistort,
+            readout_s: self.readout_s,
             ..LoadOptions::default()
         }
     }
@@ -541,6 +548,9 @@ const TUM_CROP: InputCrop = InputCrop {
 };
 /// `test_tum.py` keeps every second frame of the 30 Hz stream (DROID default).
 const TUM_STRIDE: usize = 2;
+/// Rolling-shutter readout of the TUM Kinect colour camera, seconds (measured on fr1/rpy; see
+/// the preset).
+pub const TUM_READOUT_S: f64 = 0.03;
 /// `test_euroc.py`'s image size `[320, 512]` (height, width).
 const EUROC_RESIZE_PX: (u32, u32) = (512, 320);
 
@@ -561,6 +571,7 @@ impl SlamConfig {
                 // rotation 2.17° → 2.03°; 60 frames: 1.58° → 1.23°). fr3 images are already
                 // undistorted (zero coefficients: a no-op).
                 undistort: true,
+                readout_s: TUM_READOUT_S,
                 ..InputConfig::default()
             },
             filter: MotionFilterConfig { thresh_px: 1.75 },
@@ -702,6 +713,13 @@ impl SlamConfig {
         check_min("input.stride", i.stride, 1)?;
         if let Some(m) = i.max_frames {
             check_min("input.max_frames", m, 1)?;
+        }
+        if !(i.readout_s.is_finite() && (0.0..1.0).contains(&i.readout_s)) {
+            return Err(invalid(
+                "input.readout_s",
+                "a readout time in [0, 1) seconds",
+                i.readout_s.to_string(),
+            ));
         }
         check_positive("filter.thresh_px", self.filter.thresh_px)?;
         let f = &self.frontend;

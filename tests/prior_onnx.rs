@@ -31,6 +31,7 @@ fn frame_from_u8(bytes: &[u8], w: u32, h: u32) -> Frame {
         intrinsics: densa::geometry::Intrinsics::new(50.0, 50.0, w as f64 / 2.0, h as f64 / 2.0),
         depth_m: None,
         depth_tstamp_secs: None,
+        rolling_shutter: None,
     }
 }
 

@@ -426,3 +426,35 @@ fn ground_truth_matches_poses_and_stamps() {
     assert_eq!(f.tstamp_secs, gt.stamps_secs[4]);
     assert_eq!(f.index, 4);
 }
+
+#[test]
+fn rolling_shutter_rows_come_from_their_own_poses() {
+    let mut c = config(3, SimPath::Handheld);
+    c.readout_s = 0.05;
+    let scene = SimScene::new(&c).unwrap();
+    let timing = scene.row_timing().unwrap();
+    assert!((timing.secs_per_row - 0.05 / f64::from(c.height)).abs() < 1e-15);
+    let frame = scene.render(5).unwrap();
+    assert_eq!(
+        frame.world_from_cam,
+        scene.pose(5),
+        "the frame pose is the timestamp's"
+    );
+    let w = c.width as usize * 3;
+    for row in [0u32, c.height / 2, c.height - 1] {
+        let t = scene.timestamp_secs(5) + timing.offset_secs(f64::from(row));
+        let (global, _) = scene.render_pose(&scene.pose_at_secs(t));
+        let r = row as usize;
+        assert_eq!(
+            frame.rgb.as_raw()[r * w..(r + 1) * w],
+            global.as_raw()[r * w..(r + 1) * w],
+            "row {row} is the global-shutter row of its own time"
+        );
+    }
+    // The readout moves the image: the first row differs from the global-shutter frame's.
+    let (global, _) = scene.render_pose(&scene.pose(5));
+    assert_ne!(frame.rgb.as_raw()[..w], global.as_raw()[..w]);
+    let mut bad = c.clone();
+    bad.readout_s = -0.01;
+    assert!(SimScene::new(&bad).is_err());
+}

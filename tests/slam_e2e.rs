@@ -427,3 +427,42 @@ fn a_failure_midway_leaves_a_partial_trajectory() {
             .unwrap();
     assert_eq!(json["partial"], true);
 }
+
+/// A rolling-shutter sim sequence (every row rendered from its own pose, translation
+/// included): rectifying the frames ([`densa::slam::rolling_shutter`], rotation only) must
+/// beat treating them as global-shutter frames on the hand-held path (measured: 19.0 → 12.9
+/// mm, 0.279° → 0.219°). On the orbit path, where translation and rotation cancel for the
+/// fixated object, the rotation-only model loses instead (4.0 → 17.7 mm), which is why only
+/// the TUM preset turns it on.
+#[test]
+fn rolling_shutter_rectification_beats_ignoring_it() {
+    let run = |rectify: bool| {
+        let dataset = common::sim_dataset(
+            SimConfig {
+                width: 160,
+                height: 120,
+                frames: 40,
+                readout_s: RS_TEST_READOUT_S,
+                ..SimConfig::default()
+            },
+            false,
+        );
+        let mut config = common::sim_slam_config();
+        config.system.rolling_shutter = rectify;
+        let dir = tempfile::tempdir().unwrap();
+        let options = common::run_options(SlamMode::Rgbd, config, dir.path(), "cpu");
+        let (summary, _) = run_dataset(&dataset, &options, |_| {}).unwrap();
+        let a = summary.accuracy.unwrap();
+        (a.ate_rmse_m, a.rotation_rmse_deg_orientation_aligned)
+    };
+    let (ate_off, rot_off) = run(false);
+    let (ate_on, rot_on) = run(true);
+    println!(
+        "rolling shutter ignored: {ate_off:.4} m {rot_off:.3} deg; rectified: {ate_on:.4} m {rot_on:.3} deg"
+    );
+    assert!(ate_on < 0.8 * ate_off, "ATE {ate_on} vs {ate_off}");
+    assert!(rot_on < 0.85 * rot_off, "rotation {rot_on} vs {rot_off}");
+}
+
+/// Readout of [`rolling_shutter_rectification_beats_ignoring_it`], seconds.
+const RS_TEST_READOUT_S: f64 = 0.1;

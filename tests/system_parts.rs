@@ -335,6 +335,16 @@ fn config_presets_validate_and_differ_where_droid_scripts_differ() {
         })
     );
     assert_eq!(lo.crop.map(|c| (c.width, c.height)), Some((320, 240)));
+    // Only the TUM preset (the Kinect's rolling shutter) has a readout time.
+    assert_eq!(lo.readout_s, densa::config::TUM_READOUT_S);
+    assert_eq!(demo.input.readout_s, 0.0);
+    assert_eq!(euroc.input.readout_s, 0.0);
+    for bad in [-0.01, 1.0, f64::NAN] {
+        let mut c = SlamConfig::tum();
+        c.input.readout_s = bad;
+        let e = c.validate().unwrap_err().to_string();
+        assert!(e.contains("input.readout_s"), "{e}");
+    }
     // demo.py's area rule on a KITTI frame: about 384*512 pixels, aspect kept.
     let (w, h) = SlamConfig::kitti().input.resize.target(1241, 376).unwrap();
     assert!(

@@ -13,6 +13,25 @@
 use crate::geometry::{Intrinsics, Se3};
 use glam::DVec3;
 
+/// Rolling-shutter timing of a delivered image: row `v` (delivered pixel rows, centres at
+/// integers) was exposed at `tstamp_secs + (v − mid_row) · secs_per_row`. A global-shutter image
+/// has none ([`Frame::rolling_shutter`] is `None`).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RowTiming {
+    /// Exposure time between consecutive delivered rows, seconds (the readout time over the
+    /// delivered row count; rows run top to bottom).
+    pub secs_per_row: f64,
+    /// The delivered row exposed at the frame's timestamp (the source image's middle row).
+    pub mid_row: f64,
+}
+
+impl RowTiming {
+    /// Exposure time of delivered row `v` relative to the frame's timestamp, seconds.
+    pub fn offset_secs(&self, v: f64) -> f64 {
+        (v - self.mid_row) * self.secs_per_row
+    }
+}
+
 /// A metric depth map: row-major, `data[y * width + x]`, metres, `0.0` = invalid.
 #[derive(Clone, Debug, PartialEq)]
 pub struct DepthMap {
@@ -120,6 +139,8 @@ pub struct Frame {
     /// When `depth_m` was captured, seconds (TUM's Kinect streams are not synchronised: the
     /// associated depth map is up to 20 ms away); `None` means at `tstamp_secs`.
     pub depth_tstamp_secs: Option<f64>,
+    /// Row timing of a rolling-shutter camera (TUM's Kinect); `None` for a global shutter.
+    pub rolling_shutter: Option<RowTiming>,
 }
 
 impl Frame {

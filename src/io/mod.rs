@@ -35,7 +35,7 @@ pub mod preprocess;
 pub mod sequence;
 pub mod tum;
 
-pub use frame::{DepthMap, Frame, StereoRig};
+pub use frame::{DepthMap, Frame, RowTiming, StereoRig};
 pub use preprocess::{Calibration, CropRect, RadTan, Resize};
 pub use sequence::SequenceDataset;
 
@@ -241,6 +241,10 @@ pub struct LoadOptions {
     pub load_right: bool,
     /// Frame rate for folders without `timestamps.txt`. Default [`DEFAULT_FOLDER_FPS`].
     pub folder_fps: f64,
+    /// Rolling-shutter readout time of the source camera (first to last row, top to bottom),
+    /// seconds; frames then carry their [`RowTiming`]. Default 0: a global shutter. Must be in
+    /// `[0, 1)`; not allowed with stereo rectification (its rows are not the sensor's rows).
+    pub readout_s: f64,
 }
 
 impl Default for LoadOptions {
@@ -256,6 +260,7 @@ impl Default for LoadOptions {
             calibration: None,
             load_right: true,
             folder_fps: DEFAULT_FOLDER_FPS,
+            readout_s: 0.0,
         }
     }
 }

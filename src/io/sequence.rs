@@ -7,7 +7,7 @@ use super::preprocess::{
     Calibration, CropRect, RemapTable, StereoRectification, crop_depth, crop_rgb, remap_bilinear,
     remap_depth_nearest, resize_depth, resize_rgb,
 };
-use super::{Dataset, DatasetError, DepthMap, Frame, LoadOptions, StereoRig};
+use super::{Dataset, DatasetError, DepthMap, Frame, LoadOptions, RowTiming, StereoRig};
 use crate::Trajectory;
 use crate::geometry::Intrinsics;
 use image::RgbImage;
@@ -117,6 +117,8 @@ pub struct SequenceDataset {
     crop: Option<CropRect>,
     intrinsics: Intrinsics,
     out_size: (u32, u32),
+    /// Rolling-shutter timing of the delivered frames (`LoadOptions::readout_s`).
+    row_timing: Option<RowTiming>,
     depth_scale: Option<f64>,
     ground_truth: Option<Trajectory>,
     load_right: bool,
@@ -187,6 +189,8 @@ impl SequenceDataset {
         if let Some(c) = &crop {
             k = k.cropped(f64::from(c.x0), f64::from(c.y0));
         }
+        let row_timing =
+            Self::row_timing(options.readout_s, &parts.geometry, h0, resize_to, &crop)?;
         Ok(Self {
             name: parts.name,
             frames,
@@ -200,7 +204,42 @@ impl SequenceDataset {
             depth_scale: parts.depth_scale,
             ground_truth: parts.ground_truth,
             load_right: options.load_right,
+            row_timing,
         })
+    }
+
+    /// The delivered rows' timing for a rolling-shutter readout of `readout_s` over the `h0`
+    /// source rows: delivered row `v` is resized row `v + y0`, source row
+    /// `(v + y0 + ½)/s − ½` with `s` the vertical resize factor, so it is exposed
+    /// `(v − (s·h0/2 − y0 − ½)) · readout_s/(s·h0)` after the middle row.
+    fn row_timing(
+        readout_s: f64,
+        geometry: &SourceGeometry,
+        h0: u32,
+        resize_to: Option<(u32, u32)>,
+        crop: &Option<CropRect>,
+    ) -> Result<Option<RowTiming>, DatasetError> {
+        if !(readout_s.is_finite() && (0.0..1.0).contains(&readout_s)) {
+            return Err(DatasetError::Options {
+                message: format!("readout_s must be in [0, 1) seconds, got {readout_s}"),
+            });
+        }
+        if readout_s == 0.0 {
+            return Ok(None);
+        }
+        if matches!(geometry, SourceGeometry::Rectify(_)) {
+            return Err(DatasetError::Options {
+                message: "readout_s (rolling shutter) is not supported with stereo rectification: \
+                          the rectified rows are not the sensor's rows"
+                    .into(),
+            });
+        }
+        let s = resize_to.map_or(1.0, |(_, h1)| f64::from(h1) / f64::from(h0));
+        let y0 = crop.as_ref().map_or(0.0, |c| f64::from(c.y0));
+        Ok(Some(RowTiming {
+            secs_per_row: readout_s / (s * f64::from(h0)),
+            mid_row: s * f64::from(h0) / 2.0 - y0 - 0.5,
+        }))
     }
 
     /// The source index (in the reader's full list) of delivered frame `i`.
@@ -327,10 +366,42 @@ impl Dataset for SequenceDataset {
             intrinsics: self.intrinsics,
             depth_m,
             depth_tstamp_secs: src.depth_stamp_secs,
+            rolling_shutter: self.row_timing,
         })
     }
 
     fn ground_truth(&self) -> Option<&Trajectory> {
         self.ground_truth.as_ref()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn row_timing_follows_resize_and_crop() {
+        // TUM preset: 480 source rows resized to 256, rows 8.. kept.
+        let crop = Some(CropRect {
+            x0: 16,
+            y0: 8,
+            width: 320,
+            height: 240,
+        });
+        let geometry =
+            SourceGeometry::Pinhole(crate::geometry::Intrinsics::new(500.0, 500.0, 320.0, 240.0));
+        let t = SequenceDataset::row_timing(0.03, &geometry, 480, Some((352, 256)), &crop)
+            .unwrap()
+            .unwrap();
+        assert!((t.secs_per_row - 0.03 / 256.0).abs() < 1e-15);
+        // Source middle (row 239.5 of 480) = resized row 127.5 = delivered row 119.5.
+        assert!((t.mid_row - 119.5).abs() < 1e-12);
+        assert!(
+            SequenceDataset::row_timing(0.0, &geometry, 480, None, &None)
+                .unwrap()
+                .is_none()
+        );
+        assert!(SequenceDataset::row_timing(-1.0, &geometry, 480, None, &None).is_err());
+        assert!(SequenceDataset::row_timing(f64::NAN, &geometry, 480, None, &None).is_err());
     }
 }

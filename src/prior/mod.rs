@@ -25,7 +25,7 @@ pub use scale::{
     ScaleRecord, ScaleRecovery,
 };
 
-use crate::io::{DepthMap, Frame};
+use crate::io::{DepthMap, Frame, RowTiming};
 use std::path::PathBuf;
 
 /// What the values of a depth model's output mean.
@@ -222,6 +222,10 @@ pub fn crop_frame(frame: &Frame, rect: (u32, u32, u32, u32)) -> Frame {
         intrinsics,
         depth_m,
         depth_tstamp_secs: frame.depth_tstamp_secs,
+        rolling_shutter: frame.rolling_shutter.map(|t| RowTiming {
+            mid_row: t.mid_row - y0 as f64,
+            ..t
+        }),
     }
 }
 

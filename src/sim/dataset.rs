@@ -84,6 +84,7 @@ impl Dataset for SimDataset {
             intrinsics: self.scene.intrinsics(),
             depth_m: Some(f.depth),
             depth_tstamp_secs: None,
+            rolling_shutter: self.scene.row_timing(),
         })
     }
 

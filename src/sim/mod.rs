@@ -127,6 +127,10 @@ pub struct SimConfig {
     pub path: SimPath,
     /// 2x2 supersampling of the colour images (default on).
     pub supersample: bool,
+    /// Rolling-shutter readout time, seconds (default 0: a global shutter). Row `v` of frame
+    /// `i` is rendered from the pose at `i/fps + (v + ½ − height/2) · readout_s/height`, so the
+    /// middle of the readout is at the frame's timestamp (translation included).
+    pub readout_s: f64,
 }
 
 impl Default for SimConfig {
@@ -140,6 +144,7 @@ impl Default for SimConfig {
             baseline_m: DEFAULT_BASELINE_M,
             path: SimPath::default(),
             supersample: true,
+            readout_s: 0.0,
         }
     }
 }
@@ -174,6 +179,13 @@ impl SimConfig {
                 "baseline_m",
                 "a value in (0, 0.3] metres",
                 self.baseline_m.to_string(),
+            );
+        }
+        if !(self.readout_s.is_finite() && (0.0..1.0).contains(&self.readout_s)) {
+            return bad(
+                "readout_s",
+                "a readout time in [0, 1) seconds",
+                self.readout_s.to_string(),
             );
         }
         Ok(())
@@ -307,11 +319,36 @@ impl SimScene {
 
     /// Renders RGB and depth of a camera at an arbitrary pose.
     pub fn render_pose(&self, world_from_cam: &Se3) -> (RgbImage, DepthMap) {
+        self.render_rows(std::slice::from_ref(world_from_cam))
+    }
+
+    /// Row timing of the rendered frames (`None` for a global shutter): row `v` is exposed
+    /// `(v − (height − 1)/2) · readout_s/height` after the frame's timestamp.
+    pub fn row_timing(&self) -> Option<crate::io::RowTiming> {
+        (self.config.readout_s > 0.0).then(|| crate::io::RowTiming {
+            secs_per_row: self.config.readout_s / f64::from(self.config.height),
+            mid_row: 0.5 * (f64::from(self.config.height) - 1.0),
+        })
+    }
+
+    /// The per-row `world_from_cam` of frame `i` (one pose for a global shutter).
+    fn row_poses(&self, i: usize) -> Vec<Se3> {
+        let t = self.timestamp_secs(i);
+        match self.row_timing() {
+            Some(timing) => (0..self.config.height)
+                .map(|v| self.pose_at_secs(t + timing.offset_secs(f64::from(v))))
+                .collect(),
+            None => vec![self.pose(i)],
+        }
+    }
+
+    /// Renders with one pose per row (or a single pose for every row).
+    fn render_rows(&self, world_from_cam_rows: &[Se3]) -> (RgbImage, DepthMap) {
         render::render_view(
             &self.room,
             self.light,
             self.intrinsics,
-            world_from_cam,
+            world_from_cam_rows,
             self.config.width,
             self.config.height,
             self.config.supersample,
@@ -332,10 +369,12 @@ impl SimScene {
             });
         }
         let world_from_cam = self.pose(i);
-        let (rgb, depth) = self.render_pose(&world_from_cam);
+        let rows = self.row_poses(i);
+        let (rgb, depth) = self.render_rows(&rows);
         let (right_rgb, right_depth) = if options.right {
-            let world_from_right = world_from_cam * self.right_from_left().inverse();
-            let (r, d) = self.render_pose(&world_from_right);
+            let left_from_right = self.right_from_left().inverse();
+            let right_rows: Vec<Se3> = rows.iter().map(|p| *p * left_from_right).collect();
+            let (r, d) = self.render_rows(&right_rows);
             (Some(r), Some(d))
         } else {
             (None, None)

@@ -9,6 +9,9 @@
 //! - Colour: `albedo · shading` ([`super::texture`]) of the centre ray, or, with supersampling,
 //!   the mean of the 2x2 rays at offsets `(±¼, ±¼)` px; then `round(255 c)` clamped to u8.
 //!
+//! - Rolling shutter: with one pose per row, row `v` is cast from its own pose (the sim's
+//!   [`super::SimConfig::readout_s`]); with a single pose every row shares it.
+//!
 //! Each pixel is computed independently in f64 from the pose, so images are bit-identical
 //! across runs and thread counts.
 
@@ -73,23 +76,25 @@ fn to_u8(c: f64) -> u8 {
     (c * U8_SCALE + 0.5).clamp(0.0, U8_SCALE) as u8
 }
 
-/// Renders one view: RGB and z-depth.
+/// Renders one view: RGB and z-depth. `world_from_cam_rows` holds one pose for a global
+/// shutter, or one per row (top to bottom) for a rolling shutter; it must not be empty.
 pub fn render_view(
     room: &Room,
     light: DVec3,
     intrinsics: Intrinsics,
-    world_from_cam: &Se3,
+    world_from_cam_rows: &[Se3],
     width: u32,
     height: u32,
     supersample: bool,
 ) -> (RgbImage, DepthMap) {
-    let view = View {
+    let view_of = |pose: &Se3| View {
         room,
         light,
         intrinsics,
-        rotation: world_from_cam.rotation.matrix(),
-        origin: world_from_cam.translation,
+        rotation: pose.rotation.matrix(),
+        origin: pose.translation,
     };
+    let shared = view_of(&world_from_cam_rows[0]);
     let w = width as usize;
     let h = height as usize;
     let mut image = RgbImage::new(width, height);
@@ -99,6 +104,13 @@ pub fn render_view(
         .zip(depth.par_chunks_mut(w))
         .enumerate()
         .for_each(|(y, (rgb_row, depth_row))| {
+            let own;
+            let view = if world_from_cam_rows.len() > 1 {
+                own = view_of(&world_from_cam_rows[y.min(world_from_cam_rows.len() - 1)]);
+                &own
+            } else {
+                &shared
+            };
             let v = y as f64;
             for (x, (px, d)) in rgb_row.chunks_exact_mut(3).zip(depth_row).enumerate() {
                 let u = x as f64;

@@ -32,6 +32,14 @@
 //! [`SystemTuning::depth_time_sync`] the depth map is moved to the image time
 //! ([`warp_depth`]) with the constant-velocity motion (off by default: no measured gain).
 //!
+//! ## Rolling shutter
+//! A frame with [`Frame::rolling_shutter`] timing (TUM's Kinect: `input.readout_s`) is first
+//! rectified to a global-shutter image at its timestamp ([`rolling_shutter`], rotation only),
+//! with the angular velocity predicted from the last two tracked frames, `ω = log(R_V)/Δt`
+//! (`V` the last frame-to-frame motion, so `ω` lags by 1.5 frames). Everything after sees a
+//! global-shutter camera. Without it the readout biases every tilt the same way (TUM fr1/rpy,
+//! rgbd: the pitch error grew by 4° over the 120 frames).
+//!
 //! ## Backends
 //! On the CPU backend every BA is [`crate::ba::solve`] (f64) and every correlation lookup
 //! [`CpuCorr::lookup_alt_into`]. With a GPU context ([`Slam::set_gpu`], chosen from
@@ -57,6 +65,7 @@
 //! trajectory so far marked partial.
 
 pub mod output;
+pub mod rolling_shutter;
 pub mod stereo_init;
 
 use crate::Trajectory;
@@ -186,6 +195,16 @@ pub struct SystemTuning {
     /// the ATE by less than the run-to-run spread of small numerical changes (120 frames:
     /// 23.7 mm without, 22.1 mm with; 60 frames: 21.4 and 22.3 mm).
     pub depth_time_sync: bool,
+    /// Rectify rolling-shutter frames ([`Frame::rolling_shutter`], from `input.readout_s`) to
+    /// a global shutter before anything else ([`rolling_shutter`]). Default true; false
+    /// treats them as global-shutter frames.
+    pub rolling_shutter: bool,
+    /// Frames the rolling-shutter angular velocity is measured over (default
+    /// [`DEFAULT_ROLLING_SHUTTER_SPAN`]).
+    pub rolling_shutter_span: usize,
+    /// Rectify a new keyframe's image again with the angular velocity up to its own tracked
+    /// pose before it enters the map.
+    pub rolling_shutter_rekey: bool,
     /// The weight-free operator's settings.
     pub operator: ClassicalConfig,
 }
@@ -211,6 +230,8 @@ pub const DEFAULT_MIN_TRACKED_FRACTION: f64 = 0.05;
 pub const DEFAULT_CONFIDENT_WEIGHT: f32 = 0.1;
 /// Default cap on the frames waiting for the refill.
 pub const DEFAULT_REFILL_MAX_PENDING: usize = 32;
+/// Default span of the rolling-shutter angular velocity, frames.
+pub const DEFAULT_ROLLING_SHUTTER_SPAN: usize = 2;
 /// Default lost frames in a row before the run stops.
 pub const DEFAULT_MAX_LOST_FRAMES: usize = 10;
 /// [`Slam::backend_name`] on the GPU (the name `summary.json` reports).
@@ -272,6 +293,9 @@ impl Default for SystemTuning {
             max_lost_frames: DEFAULT_MAX_LOST_FRAMES,
             huber_px: DEFAULT_HUBER_PX,
             depth_time_sync: false,
+            rolling_shutter: true,
+            rolling_shutter_span: DEFAULT_ROLLING_SHUTTER_SPAN,
+            rolling_shutter_rekey: true,
             refill: true,
             refill_max_pending: DEFAULT_REFILL_MAX_PENDING,
             operator: ClassicalConfig::default(),
@@ -409,6 +433,9 @@ pub struct Slam {
     pending: std::collections::VecDeque<(usize, FrameData)>,
     /// The time `velocity` spans (between the last two tracked frames), seconds.
     velocity_dt_secs: Option<f64>,
+    /// `(stamp, cam_from_world)` of the last tracked frames, newest last (at most
+    /// [`SystemTuning::rolling_shutter_span`] + 1), for the rolling-shutter angular velocity.
+    recent_poses: std::collections::VecDeque<(f64, Se3)>,
     lost_in_row: usize,
     stages: StageSecs,
     stopped: Option<String>,
@@ -504,6 +531,7 @@ impl Slam {
             velocity: Se3::IDENTITY,
             pending: std::collections::VecDeque::new(),
             velocity_dt_secs: None,
+            recent_poses: std::collections::VecDeque::new(),
             lost_in_row: 0,
             stages: StageSecs::default(),
             stopped: None,
@@ -747,6 +775,27 @@ impl Slam {
         Some(Se3::exp(&xi))
     }
 
+    /// The angular velocity (camera frame, rad/s) the next frame is predicted to turn at: that
+    /// of the last frame-to-frame motion `V = cam_k_from_cam_k−1`, `log(R_V)/Δt`; zero before
+    /// two frames are tracked.
+    fn predicted_omega(&self) -> DVec3 {
+        let n = self.recent_poses.len();
+        let span = self
+            .tuning
+            .rolling_shutter_span
+            .max(1)
+            .min(n.saturating_sub(1));
+        if span == 0 {
+            return DVec3::ZERO;
+        }
+        let (t1, new) = self.recent_poses[n - 1];
+        let (t0, old) = self.recent_poses[n - 1 - span];
+        if t1 <= t0 {
+            return DVec3::ZERO;
+        }
+        (new * old.inverse()).rotation.log() / (t1 - t0)
+    }
+
     /// Whether BA has a depth term (a sensor, or the prior's metric depth).
     fn has_depth_term(&self) -> bool {
         matches!(self.mode, SlamMode::Rgbd | SlamMode::Prior)
@@ -815,6 +864,17 @@ impl Slam {
         if self.stopped.is_some() {
             return Ok(());
         }
+        let source_frame = frame;
+        let rectified;
+        let frame = match frame.rolling_shutter {
+            Some(_) if self.tuning.rolling_shutter => {
+                let t = Instant::now();
+                rectified = rolling_shutter::rectify_frame(frame, self.predicted_omega());
+                self.stages.features += secs_since(t);
+                &rectified
+            }
+            _ => frame,
+        };
         let mut data = self.prepare(frame)?;
         if self.keyframes.is_empty() {
             if self.mode == SlamMode::Prior {
@@ -836,6 +896,8 @@ impl Slam {
                 lost: false,
             });
             self.last_cam_from_world = Some(Se3::IDENTITY);
+            self.recent_poses
+                .push_back((frame.tstamp_secs, Se3::IDENTITY));
             if self.rig.is_some() {
                 // Stereo: the first keyframe's depth comes from its own stereo edge.
                 let t = Instant::now();
@@ -875,8 +937,38 @@ impl Slam {
             .map(|r| frame.tstamp_secs - r.tstamp_secs)
             .filter(|dt| *dt > 0.0);
         self.last_cam_from_world = Some(pose);
+        self.recent_poses.push_back((frame.tstamp_secs, pose));
+        while self.recent_poses.len() > self.tuning.rolling_shutter_span.max(1) + 1 {
+            self.recent_poses.pop_front();
+        }
         let ref_pose = self.keyframes[r].cam_from_world;
         let is_keyframe = !lost && flow > self.config.filter.thresh_px;
+        let rekey;
+        let frame = match (
+            source_frame.rolling_shutter,
+            self.tuning.rolling_shutter_rekey,
+        ) {
+            (Some(_), true) if is_keyframe && self.tuning.rolling_shutter => {
+                // The keyframe's image is rectified again with the angular velocity measured
+                // up to its own tracked pose (half a frame of lag instead of the prediction's).
+                let t = Instant::now();
+                let n = self.recent_poses.len();
+                let omega =
+                    match (n >= 2).then(|| (self.recent_poses[n - 2], self.recent_poses[n - 1])) {
+                        Some(((t0, p0), (t1, p1))) if t1 > t0 => {
+                            (p1 * p0.inverse()).rotation.log() / (t1 - t0)
+                        }
+                        _ => DVec3::ZERO,
+                    };
+                rekey = rolling_shutter::rectify_frame(source_frame, omega);
+                self.stages.features += secs_since(t);
+                let sensor = data.sensor_disp.is_some();
+                data = self.prepare(&rekey)?;
+                debug_assert_eq!(sensor, data.sensor_disp.is_some());
+                &rekey
+            }
+            _ => frame,
+        };
         if is_keyframe {
             if self.mode == SlamMode::Prior {
                 // The previous keyframe's BA depths carried over feed the robust fit.

@@ -1,0 +1,162 @@
+//! Rolling-shutter rectification, rotation only.
+//!
+//! A rolling-shutter camera exposes row `v` at `t + δ(v)`, `δ(v) = (v − v_mid) · τ`
+//! ([`RowTiming`]). While the camera turns at angular velocity `ω` (camera frame:
+//! `cam(t+δ)_from_cam(t) = Exp(ω δ)`), the ray `r` that a global-shutter camera at `t` sees
+//! through pixel `q = π(K r)` appears in the rolling-shutter image at
+//!
+//! ```text
+//! p = π(K · Exp(ω δ(p_v)) · r)
+//! ```
+//!
+//! an implicit equation in the row `p_v`. [`rectify_map`] solves it per output pixel by
+//! fixed-point iteration from `p_v = q_v` ([`FIXED_POINT_ITERS`] rounds: the map
+//! `p_v ↦ (K Exp(ω δ(p_v)) r)_v` contracts by about `|ω| τ f ≪ 1`, `τ` the row time), and [`rectify_frame`]
+//! resamples the image through it (bilinear; samples beyond the border take the nearest edge
+//! pixel, since the rotation moves the border by a few pixels at most) and the depth map
+//! (nearest; values kept: a rotation by `|ω δ|` about the centre changes z by a factor
+//! `cos |ω δ| > 0.999` for the angles here). The result is a global-shutter frame at the
+//! frame's timestamp with the same intrinsics.
+//!
+//! The translation during the readout is neglected (it moves near points by
+//! `|v| δ f / Z`: at 0.5 m/s, 15 ms and 1 m about a pixel at 1/8 resolution of TUM's
+//! largest offsets, against several pixels for the rotation), and so is the lens distortion
+//! between the delivered and the sensor rows. The SLAM system predicts `ω` from the last two
+//! tracked frames ([`super::Slam`]).
+
+use crate::geometry::Intrinsics;
+use crate::io::preprocess::{RemapTable, remap_bilinear, remap_depth_nearest};
+use crate::io::{Frame, RowTiming};
+use glam::{DQuat, DVec3};
+use rayon::prelude::*;
+
+/// Fixed-point rounds of [`rectify_map`]: each shrinks the row error by the factor `|ω| τ f`
+/// (0.05 at TUM's fastest turns, 1.5 rad/s, at 320 x 240), so four rounds leave about
+/// 1e-5 px of a few-pixel start.
+pub const FIXED_POINT_ITERS: usize = 4;
+
+/// The inverse map of the global-shutter image at the frame's timestamp: for each output
+/// pixel, the rolling-shutter pixel that saw the same ray, clamped to the image.
+pub fn rectify_map(
+    k: &Intrinsics,
+    width: u32,
+    height: u32,
+    timing: &RowTiming,
+    omega_cam: DVec3,
+) -> RemapTable {
+    let (w, h) = (width as usize, height as usize);
+    let max_u = (width.max(1) - 1) as f32;
+    let max_v = (height.max(1) - 1) as f32;
+    let mut src_px = vec![[0.0f32; 2]; w * h];
+    src_px
+        .par_chunks_mut(w.max(1))
+        .enumerate()
+        .for_each(|(y, row)| {
+            for (x, out) in row.iter_mut().enumerate() {
+                let ray = DVec3::new((x as f64 - k.cx) / k.fx, (y as f64 - k.cy) / k.fy, 1.0);
+                let mut p = [x as f64, y as f64];
+                for _ in 0..FIXED_POINT_ITERS {
+                    let turn = DQuat::from_scaled_axis(omega_cam * timing.offset_secs(p[1]));
+                    let c = turn * ray;
+                    if c.z <= 0.0 {
+                        break;
+                    }
+                    p = [k.fx * c.x / c.z + k.cx, k.fy * c.y / c.z + k.cy];
+                }
+                *out = [
+                    (p[0] as f32).clamp(0.0, max_u),
+                    (p[1] as f32).clamp(0.0, max_v),
+                ];
+            }
+        });
+    RemapTable {
+        width,
+        height,
+        src_width: width,
+        src_height: height,
+        src_px,
+    }
+}
+
+/// `frame` rectified to a global shutter at its timestamp for angular velocity `omega_cam`
+/// (rad/s, camera frame); a global-shutter frame comes back unchanged. The right image of a
+/// rectified stereo pair shares the left camera's orientation, so it takes the same map.
+pub fn rectify_frame(frame: &Frame, omega_cam: DVec3) -> Frame {
+    let Some(timing) = frame.rolling_shutter else {
+        return frame.clone();
+    };
+    let (w, h) = frame.size();
+    let map = rectify_map(&frame.intrinsics, w, h, &timing, omega_cam);
+    Frame {
+        index: frame.index,
+        tstamp_secs: frame.tstamp_secs,
+        image: remap_bilinear(&frame.image, &map),
+        right: frame.right.as_ref().map(|r| remap_bilinear(r, &map)),
+        intrinsics: frame.intrinsics,
+        depth_m: frame.depth_m.as_ref().map(|d| remap_depth_nearest(d, &map)),
+        depth_tstamp_secs: frame.depth_tstamp_secs,
+        rolling_shutter: None,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const K: Intrinsics = Intrinsics::new(200.0, 200.0, 79.5, 59.5);
+
+    fn timing() -> RowTiming {
+        RowTiming {
+            secs_per_row: 0.03 / 120.0,
+            mid_row: 59.5,
+        }
+    }
+
+    #[test]
+    fn no_rotation_is_the_identity_map() {
+        let m = rectify_map(&K, 160, 120, &timing(), DVec3::ZERO);
+        for (i, p) in m.src_px.iter().enumerate() {
+            assert_eq!(*p, [(i % 160) as f32, (i / 160) as f32]);
+        }
+    }
+
+    #[test]
+    fn the_map_solves_the_row_equation() {
+        // Each source pixel must be where the rotated ray lands at *its own* row time.
+        let omega = DVec3::new(1.2, -0.7, 0.3);
+        let t = timing();
+        let m = rectify_map(&K, 160, 120, &t, omega);
+        for &(x, y) in &[(10u32, 10u32), (80, 60), (150, 110), (3, 100)] {
+            let p = m.get(x, y).unwrap();
+            if p[0] <= 0.0 || p[1] <= 0.0 || p[0] >= 159.0 || p[1] >= 119.0 {
+                continue; // clamped
+            }
+            let ray = DVec3::new((x as f64 - K.cx) / K.fx, (y as f64 - K.cy) / K.fy, 1.0);
+            let c = DQuat::from_scaled_axis(omega * t.offset_secs(p[1] as f64)) * ray;
+            let u = K.fx * c.x / c.z + K.cx;
+            let v = K.fy * c.y / c.z + K.cy;
+            assert!((u - p[0] as f64).abs() < 1e-3, "u {u} vs {}", p[0]);
+            assert!((v - p[1] as f64).abs() < 1e-3, "v {v} vs {}", p[1]);
+        }
+        // The middle row is exposed at the timestamp: it does not move.
+        let mid = m.get(80, 59).unwrap();
+        assert!((mid[0] - 80.0).abs() < 0.1 && (mid[1] - 59.0).abs() < 0.1);
+    }
+
+    #[test]
+    fn a_pan_shears_the_rows() {
+        // Turning about the camera y axis moves later rows further in x: a shear whose size
+        // is f · ω · δ at the top and bottom rows.
+        let omega = DVec3::new(0.0, 1.0, 0.0);
+        let t = timing();
+        let m = rectify_map(&K, 160, 120, &t, omega);
+        let top = m.get(80, 0).unwrap()[0] - 80.0;
+        let bottom = m.get(80, 119).unwrap()[0] - 80.0;
+        let expect = K.fx * 1.0 * t.offset_secs(119.0);
+        assert!(top < 0.0 && bottom > 0.0, "top {top} bottom {bottom}");
+        assert!(
+            ((bottom as f64) - expect).abs() < 0.05 * expect,
+            "{bottom} vs {expect}"
+        );
+    }
+}
