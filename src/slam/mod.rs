@@ -34,11 +34,18 @@
 //!
 //! ## Rolling shutter
 //! A frame with [`Frame::rolling_shutter`] timing (TUM's Kinect: `input.readout_s`) is first
-//! rectified to a global-shutter image at its timestamp ([`rolling_shutter`], rotation only),
-//! with the angular velocity predicted from the last two tracked frames, `ω = log(R_V)/Δt`
-//! (`V` the last frame-to-frame motion, so `ω` lags by 1.5 frames). Everything after sees a
-//! global-shutter camera. Without it the readout biases every tilt the same way (TUM fr1/rpy,
-//! rgbd: the pitch error grew by 4° over the 120 frames).
+//! rectified to a global-shutter image at its timestamp ([`rolling_shutter`], rotation only)
+//! with the angular velocity predicted over the last [`SystemTuning::rolling_shutter_span`]
+//! tracked frames, `ω = log(R_new R_old⁻¹)/Δt` (lagging by about two frames). Once the frame
+//! is tracked it is rectified again with the velocity up to its own pose
+//! ([`SystemTuning::rolling_shutter_rekey`]) before it becomes a keyframe or waits for the
+//! refill. Measuring `ω` over one frame only, or skipping the second rectification, lets the
+//! tracking error feed back into the next rectification (TUM fr1/rpy diverged with a 40 ms
+//! readout). Without the rectification the readout biases every tilt the same way (TUM
+//! fr1/rpy, rgbd: the pitch error grew by 4° over the 120 frames). The model neglects the
+//! translation during the readout: on the sim's orbit, where translation and rotation cancel
+//! for the fixated object, rectifying makes the ATE worse (4.0 → 17.7 mm), so only the TUM
+//! preset sets a readout.
 //!
 //! ## Backends
 //! On the CPU backend every BA is [`crate::ba::solve`] (f64) and every correlation lookup
@@ -202,8 +209,11 @@ pub struct SystemTuning {
     /// Frames the rolling-shutter angular velocity is measured over (default
     /// [`DEFAULT_ROLLING_SHUTTER_SPAN`]).
     pub rolling_shutter_span: usize,
-    /// Rectify a new keyframe's image again with the angular velocity up to its own tracked
-    /// pose before it enters the map.
+    /// Rectify a tracked frame's image again with the angular velocity up to its own tracked
+    /// pose (half a frame of lag instead of the prediction's two) before it enters the map as
+    /// a keyframe or waits for the [`Self::refill`]. Default true (TUM fr1/rpy 120 frames,
+    /// rgbd: 19.6 mm and 1.09° with the prediction alone, 14.6 mm and 0.92° with this; it
+    /// costs one more feature extraction per frame).
     pub rolling_shutter_rekey: bool,
     /// The weight-free operator's settings.
     pub operator: ClassicalConfig,
@@ -948,9 +958,12 @@ impl Slam {
             source_frame.rolling_shutter,
             self.tuning.rolling_shutter_rekey,
         ) {
-            (Some(_), true) if is_keyframe && self.tuning.rolling_shutter => {
-                // The keyframe's image is rectified again with the angular velocity measured
-                // up to its own tracked pose (half a frame of lag instead of the prediction's).
+            (Some(_), true)
+                if (is_keyframe || (self.tuning.refill && !lost))
+                    && self.tuning.rolling_shutter =>
+            {
+                // The image is rectified again with the angular velocity measured up to its
+                // own tracked pose (half a frame of lag instead of the prediction's two).
                 let t = Instant::now();
                 let n = self.recent_poses.len();
                 let omega =

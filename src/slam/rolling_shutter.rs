@@ -9,7 +9,8 @@
 //! p = π(K · Exp(ω δ(p_v)) · r)
 //! ```
 //!
-//! an implicit equation in the row `p_v`. [`rectify_map`] solves it per output pixel by
+//! an implicit equation in the row `p_v` (`Exp(ω δ)` to second order in `ω δ`, see
+//! [`rectify_map`]). [`rectify_map`] solves it per output pixel by
 //! fixed-point iteration from `p_v = q_v` ([`FIXED_POINT_ITERS`] rounds: the map
 //! `p_v ↦ (K Exp(ω δ(p_v)) r)_v` contracts by about `|ω| τ f ≪ 1`, `τ` the row time), and [`rectify_frame`]
 //! resamples the image through it (bilinear; samples beyond the border take the nearest edge
@@ -27,7 +28,7 @@
 use crate::geometry::Intrinsics;
 use crate::io::preprocess::{RemapTable, remap_bilinear, remap_depth_nearest};
 use crate::io::{Frame, RowTiming};
-use glam::{DQuat, DVec3};
+use glam::DVec3;
 use rayon::prelude::*;
 
 /// Fixed-point rounds of [`rectify_map`]: each shrinks the row error by the factor `|ω| τ f`
@@ -54,10 +55,14 @@ pub fn rectify_map(
         .for_each(|(y, row)| {
             for (x, out) in row.iter_mut().enumerate() {
                 let ray = DVec3::new((x as f64 - k.cx) / k.fx, (y as f64 - k.cy) / k.fy, 1.0);
+                // Exp(ω δ) r = r + δ ω×r + ½ δ² ω×(ω×r) + O(|ω δ|³): the cubic term is below
+                // 1e-6 rad for |ω δ| < 0.02 (1.5 rad/s over half of a 30 ms readout).
+                let a = omega_cam.cross(ray);
+                let b = 0.5 * omega_cam.cross(a);
                 let mut p = [x as f64, y as f64];
                 for _ in 0..FIXED_POINT_ITERS {
-                    let turn = DQuat::from_scaled_axis(omega_cam * timing.offset_secs(p[1]));
-                    let c = turn * ray;
+                    let d = timing.offset_secs(p[1]);
+                    let c = ray + d * (a + d * b);
                     if c.z <= 0.0 {
                         break;
                     }
@@ -102,6 +107,7 @@ pub fn rectify_frame(frame: &Frame, omega_cam: DVec3) -> Frame {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use glam::DQuat;
 
     const K: Intrinsics = Intrinsics::new(200.0, 200.0, 79.5, 59.5);
 
