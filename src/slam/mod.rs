@@ -82,7 +82,7 @@ use crate::corr::{CorrConfig, CpuCorr, Edge as CorrEdge, FeatureMaps};
 use crate::features::{FeatureExtractor, FeatureMap};
 use crate::geometry::{Intrinsics, Se3};
 use crate::gpu::GpuContext;
-use crate::io::Frame;
+use crate::io::{Frame, RowTiming};
 use crate::update::{
     ClassicalConfig, ClassicalOperator, EdgeFrames, EdgeImages, Luma, UpdateInput, UpdateOperator,
 };
@@ -242,6 +242,9 @@ pub const DEFAULT_CONFIDENT_WEIGHT: f32 = 0.1;
 pub const DEFAULT_REFILL_MAX_PENDING: usize = 32;
 /// Default span of the rolling-shutter angular velocity, frames.
 pub const DEFAULT_ROLLING_SHUTTER_SPAN: usize = 2;
+/// A tracked rolling-shutter frame is rectified again only when the new angular velocity
+/// moves some pixel by at least this much, input pixels (1/32 of a grid cell at stride 8).
+pub const REKEY_MIN_SHIFT_PX: f64 = 0.25;
 /// Default lost frames in a row before the run stops.
 pub const DEFAULT_MAX_LOST_FRAMES: usize = 10;
 /// [`Slam::backend_name`] on the GPU (the name `summary.json` reports).
@@ -806,6 +809,28 @@ impl Slam {
         (new * old.inverse()).rotation.log() / (t1 - t0)
     }
 
+    /// The angular velocity up to the newest tracked pose, when rectifying with it instead of
+    /// `first` moves some pixel by [`REKEY_MIN_SHIFT_PX`] or more (`|Δω| · max|δ| · f`);
+    /// `None` otherwise.
+    fn rekey_omega(&self, first: DVec3, timing: &RowTiming, frame: &Frame) -> Option<DVec3> {
+        let n = self.recent_poses.len();
+        if n < 2 {
+            return None;
+        }
+        let ((t0, p0), (t1, p1)) = (self.recent_poses[n - 2], self.recent_poses[n - 1]);
+        if t1 <= t0 {
+            return None;
+        }
+        let omega = (p1 * p0.inverse()).rotation.log() / (t1 - t0);
+        let h = f64::from(frame.size().1);
+        let max_offset = timing
+            .offset_secs(0.0)
+            .abs()
+            .max(timing.offset_secs(h - 1.0).abs());
+        let f = frame.intrinsics.fx.max(frame.intrinsics.fy);
+        ((omega - first).length() * max_offset * f >= REKEY_MIN_SHIFT_PX).then_some(omega)
+    }
+
     /// Whether BA has a depth term (a sensor, or the prior's metric depth).
     fn has_depth_term(&self) -> bool {
         matches!(self.mode, SlamMode::Rgbd | SlamMode::Prior)
@@ -876,10 +901,11 @@ impl Slam {
         }
         let source_frame = frame;
         let rectified;
+        let first_omega = self.predicted_omega();
         let frame = match frame.rolling_shutter {
             Some(_) if self.tuning.rolling_shutter => {
                 let t = Instant::now();
-                rectified = rolling_shutter::rectify_frame(frame, self.predicted_omega());
+                rectified = rolling_shutter::rectify_frame(frame, first_omega);
                 self.stages.features += secs_since(t);
                 &rectified
             }
@@ -954,33 +980,27 @@ impl Slam {
         let ref_pose = self.keyframes[r].cam_from_world;
         let is_keyframe = !lost && flow > self.config.filter.thresh_px;
         let rekey;
-        let frame = match (
-            source_frame.rolling_shutter,
-            self.tuning.rolling_shutter_rekey,
-        ) {
-            (Some(_), true)
+        let again = match source_frame.rolling_shutter {
+            Some(timing)
                 if (is_keyframe || (self.tuning.refill && !lost))
-                    && self.tuning.rolling_shutter =>
+                    && self.tuning.rolling_shutter
+                    && self.tuning.rolling_shutter_rekey =>
             {
+                self.rekey_omega(first_omega, &timing, source_frame)
+            }
+            _ => None,
+        };
+        let frame = match again {
+            Some(omega) => {
                 // The image is rectified again with the angular velocity measured up to its
                 // own tracked pose (half a frame of lag instead of the prediction's two).
                 let t = Instant::now();
-                let n = self.recent_poses.len();
-                let omega =
-                    match (n >= 2).then(|| (self.recent_poses[n - 2], self.recent_poses[n - 1])) {
-                        Some(((t0, p0), (t1, p1))) if t1 > t0 => {
-                            (p1 * p0.inverse()).rotation.log() / (t1 - t0)
-                        }
-                        _ => DVec3::ZERO,
-                    };
                 rekey = rolling_shutter::rectify_frame(source_frame, omega);
                 self.stages.features += secs_since(t);
-                let sensor = data.sensor_disp.is_some();
                 data = self.prepare(&rekey)?;
-                debug_assert_eq!(sensor, data.sensor_disp.is_some());
                 &rekey
             }
-            _ => frame,
+            None => frame,
         };
         if is_keyframe {
             if self.mode == SlamMode::Prior {
