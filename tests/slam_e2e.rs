@@ -431,9 +431,9 @@ fn a_failure_midway_leaves_a_partial_trajectory() {
 /// A rolling-shutter sim sequence (every row rendered from its own pose, translation
 /// included): rectifying the frames ([`densa::slam::rolling_shutter`], rotation only) must
 /// beat treating them as global-shutter frames on the hand-held path (measured: 19.0 → 13.8
-/// mm, 0.279° → 0.234°; the rest is mostly the translation during the readout). On the orbit path, where translation and rotation cancel for the
-/// fixated object, the rotation-only model loses instead (4.0 → 17.7 mm), which is why only
-/// the TUM preset turns it on.
+/// mm, 0.279° → 0.234°; the rest is mostly the translation during the readout). On the orbit
+/// path, where translation and rotation cancel for the fixated object, the rotation-only
+/// model loses instead (4.0 → 18.7 mm), which is why only the TUM preset turns it on.
 #[test]
 fn rolling_shutter_rectification_beats_ignoring_it() {
     let run = |rectify: bool| {

@@ -44,7 +44,7 @@
 //! readout). Without the rectification the readout biases every tilt the same way (TUM
 //! fr1/rpy, rgbd: the pitch error grew by 4° over the 120 frames). The model neglects the
 //! translation during the readout: on the sim's orbit, where translation and rotation cancel
-//! for the fixated object, rectifying makes the ATE worse (4.0 → 17.7 mm), so only the TUM
+//! for the fixated object, rectifying makes the ATE worse (4.0 → 18.7 mm), so only the TUM
 //! preset sets a readout.
 //!
 //! ## Backends
