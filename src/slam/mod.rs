@@ -212,8 +212,9 @@ pub struct SystemTuning {
     /// Rectify a tracked frame's image again with the angular velocity up to its own tracked
     /// pose (half a frame of lag instead of the prediction's two) before it enters the map as
     /// a keyframe or waits for the [`Self::refill`]. Default true (TUM fr1/rpy 120 frames,
-    /// rgbd: 19.6 mm and 1.09° with the prediction alone, 14.6 mm and 0.92° with this; it
-    /// costs one more feature extraction per frame).
+    /// rgbd, measured while developing it: 19.6 mm and 1.09° with the prediction alone, 15.3
+    /// mm and 0.97° re-rectifying keyframes only, 14.6 mm and 0.92° re-rectifying every
+    /// tracked frame; it costs one more feature extraction per frame).
     pub rolling_shutter_rekey: bool,
     /// The weight-free operator's settings.
     pub operator: ClassicalConfig,
