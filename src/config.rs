@@ -549,9 +549,10 @@ const TUM_CROP: InputCrop = InputCrop {
 /// `test_tum.py` keeps every second frame of the 30 Hz stream (DROID default).
 const TUM_STRIDE: usize = 2;
 /// Rolling-shutter readout of the TUM Kinect colour camera, seconds, chosen on fr1/rpy (120
-/// frames, rgbd): 0 gives 22.0 mm and 2.11°, 28 / 30 / 32 ms give 15.4 / 15.2 / 14.6 mm and
-/// 0.95-0.99°, 35 ms and more let the tracking error feed back into the rectification
-/// (20.5 mm at 35 ms, diverging beyond 40 ms).
+/// frames, rgbd): 0 gives 22.0 mm and 2.11°, 28 / 30 / 32 ms give 14.8 / 14.6 / 13.9 mm and
+/// 0.91-0.94°. Longer readouts let the tracking error feed back into the rectification (in
+/// an earlier variant that re-rectified keyframes only: 20.5 mm at 35 ms, 23.5 mm at 40 ms,
+/// and divergence at 40 ms with a one-frame velocity).
 pub const TUM_READOUT_S: f64 = 0.03;
 /// `test_euroc.py`'s image size `[320, 512]` (height, width).
 const EUROC_RESIZE_PX: (u32, u32) = (512, 320);
