@@ -983,7 +983,8 @@ impl Slam {
         let rekey;
         let again = match source_frame.rolling_shutter {
             Some(timing)
-                if (is_keyframe || (self.tuning.refill && !lost))
+                if (is_keyframe
+                    || (self.tuning.refill && self.tuning.refill_max_pending > 0 && !lost))
                     && self.tuning.rolling_shutter
                     && self.tuning.rolling_shutter_rekey =>
             {
