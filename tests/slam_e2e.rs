@@ -452,6 +452,11 @@ fn rolling_shutter_rectification_beats_ignoring_it() {
         let dir = tempfile::tempdir().unwrap();
         let options = common::run_options(SlamMode::Rgbd, config, dir.path(), "cpu");
         let (summary, _) = run_dataset(&dataset, &options, |_| {}).unwrap();
+        // The summary says whether (and for which readout) the frames were rectified.
+        match summary.rolling_shutter_readout_s {
+            Some(r) => assert!(rectify && (r - RS_TEST_READOUT_S).abs() < 1e-12, "{r}"),
+            None => assert!(!rectify),
+        }
         let a = summary.accuracy.unwrap();
         (a.ate_rmse_m, a.rotation_rmse_deg_orientation_aligned)
     };

@@ -421,6 +421,9 @@ pub struct SlamResult {
     pub backend_proximity_edges: usize,
     /// The depth prior's models and per-keyframe scale fits (prior mode).
     pub prior: Option<crate::prior::PriorSummary>,
+    /// The rolling-shutter readout the frames were rectified for (seconds over the delivered
+    /// rows), `None` when no frame was rectified.
+    pub rolling_shutter_readout_s: Option<f64>,
 }
 
 /// The SLAM engine: feed frames with [`Slam::track`], then call [`Slam::finish`].
@@ -447,6 +450,8 @@ pub struct Slam {
     pending: std::collections::VecDeque<(usize, FrameData)>,
     /// The time `velocity` spans (between the last two tracked frames), seconds.
     velocity_dt_secs: Option<f64>,
+    /// The readout of the last rolling-shutter frame rectified (for the summary).
+    rectified_readout_s: Option<f64>,
     /// `(stamp, cam_from_world)` of the last tracked frames, newest last (at most
     /// [`SystemTuning::rolling_shutter_span`] + 1), for the rolling-shutter angular velocity.
     recent_poses: std::collections::VecDeque<(f64, Se3)>,
@@ -545,6 +550,7 @@ impl Slam {
             velocity: Se3::IDENTITY,
             pending: std::collections::VecDeque::new(),
             velocity_dt_secs: None,
+            rectified_readout_s: None,
             recent_poses: std::collections::VecDeque::new(),
             lost_in_row: 0,
             stages: StageSecs::default(),
@@ -904,7 +910,8 @@ impl Slam {
         let rectified;
         let first_omega = self.predicted_omega();
         let frame = match frame.rolling_shutter {
-            Some(_) if self.tuning.rolling_shutter => {
+            Some(timing) if self.tuning.rolling_shutter => {
+                self.rectified_readout_s = Some(timing.secs_per_row * f64::from(frame.size().1));
                 let t = Instant::now();
                 rectified = rolling_shutter::rectify_frame(frame, first_omega);
                 self.stages.features += secs_since(t);
@@ -1757,6 +1764,7 @@ impl Slam {
             lost_frames,
             points,
             stages: self.stages,
+            rolling_shutter_readout_s: self.rectified_readout_s,
         })
     }
 

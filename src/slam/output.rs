@@ -78,6 +78,9 @@ pub struct RunSummary {
     pub ate_rmse_m: Option<f64>,
     /// Prior mode: the scale recovery method, the model names and the per-keyframe fits.
     pub prior: Option<crate::prior::PriorSummary>,
+    /// The rolling-shutter readout the frames were rectified for, seconds over the delivered
+    /// rows (`input.readout_s` scaled by the crop); `null` for global-shutter input.
+    pub rolling_shutter_readout_s: Option<f64>,
 }
 
 /// Peak resident set size from `/proc/self/status` (`VmHWM`), bytes.
@@ -286,6 +289,7 @@ pub fn run_dataset(
         ate_rmse_m: accuracy.as_ref().map(|a| a.ate_rmse_m),
         accuracy,
         prior: result.prior.clone(),
+        rolling_shutter_readout_s: result.rolling_shutter_readout_s,
     };
     write_outputs(&options.out, &summary, &result)?;
     Ok((summary, result))
@@ -342,6 +346,12 @@ impl RunSummary {
             self.stages.backend,
             self.stages.refill
         );
+        if let Some(r) = self.rolling_shutter_readout_s {
+            s += &format!(
+                "rolling shutter: rectified ({:.1} ms readout over the rows used)\n",
+                1e3 * r
+            );
+        }
         s += &format!(
             "backend {}{}\n",
             self.backend,
