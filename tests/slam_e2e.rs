@@ -297,7 +297,7 @@ fn tum_rgbd_short_window() {
     );
 }
 
-/// Memory stays bounded: with a keyframe buffer of 3, a sequence 4x longer adds only the
+/// Memory stays bounded: with a keyframe buffer of 3, a sequence 10x longer adds only the
 /// pose-and-depth remainder of each extra keyframe (and a frame record per frame), never
 /// their images or features.
 #[test]
@@ -321,7 +321,7 @@ fn keyframe_memory_is_bounded_on_a_longer_sequence() {
         run_dataset(&ds, &options, |_| {}).unwrap().0
     };
     let short = run(60);
-    let long = run(240);
+    let long = run(600);
     // Both runs are past the buffer, so both hold exactly 3 keyframes with images.
     assert!(
         short.keyframes > 3,
@@ -341,6 +341,16 @@ fn keyframe_memory_is_bounded_on_a_longer_sequence() {
     let allowed = short.keyframe_memory_bytes
         + (long.keyframes - short.keyframes) * frozen_bytes
         + (long.frames - short.frames) * record_bytes;
+    println!(
+        "keyframe memory: {} B after {} frames ({} keyframes), {} B after {} ({} keyframes); peak RSS {:?}",
+        short.keyframe_memory_bytes,
+        short.frames,
+        short.keyframes,
+        long.keyframe_memory_bytes,
+        long.frames,
+        long.keyframes,
+        long.peak_rss_bytes
+    );
     assert!(
         long.keyframe_memory_bytes <= allowed,
         "{} bytes after {} frames vs {} allowed ({} after {})",
