@@ -717,7 +717,7 @@ impl SlamConfig {
         if let Some(m) = i.max_frames {
             check_min("input.max_frames", m, 1)?;
         }
-        if !(i.readout_s.is_finite() && (0.0..1.0).contains(&i.readout_s)) {
+        if !crate::io::RowTiming::is_valid_readout_s(i.readout_s) {
             return Err(invalid(
                 "input.readout_s",
                 "a readout time in [0, 1) seconds",

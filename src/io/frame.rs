@@ -26,6 +26,12 @@ pub struct RowTiming {
 }
 
 impl RowTiming {
+    /// Whether `readout_s` is an accepted rolling-shutter readout time: finite, in `[0, 1)`
+    /// seconds (0 = a global shutter).
+    pub fn is_valid_readout_s(readout_s: f64) -> bool {
+        readout_s.is_finite() && (0.0..1.0).contains(&readout_s)
+    }
+
     /// Exposure time of delivered row `v` relative to the frame's timestamp, seconds.
     pub fn offset_secs(&self, v: f64) -> f64 {
         (v - self.mid_row) * self.secs_per_row

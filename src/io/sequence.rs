@@ -219,7 +219,7 @@ impl SequenceDataset {
         resize_to: Option<(u32, u32)>,
         crop: &Option<CropRect>,
     ) -> Result<Option<RowTiming>, DatasetError> {
-        if !(readout_s.is_finite() && (0.0..1.0).contains(&readout_s)) {
+        if !RowTiming::is_valid_readout_s(readout_s) {
             return Err(DatasetError::Options {
                 message: format!("readout_s must be in [0, 1) seconds, got {readout_s}"),
             });

@@ -181,7 +181,7 @@ impl SimConfig {
                 self.baseline_m.to_string(),
             );
         }
-        if !(self.readout_s.is_finite() && (0.0..1.0).contains(&self.readout_s)) {
+        if !crate::io::RowTiming::is_valid_readout_s(self.readout_s) {
             return bad(
                 "readout_s",
                 "a readout time in [0, 1) seconds",

@@ -795,40 +795,39 @@ impl Slam {
         Some(Se3::exp(&xi))
     }
 
-    /// The angular velocity (camera frame, rad/s) the next frame is predicted to turn at: that
-    /// of the last frame-to-frame motion `V = cam_k_from_cam_k−1`, `log(R_V)/Δt`; zero before
-    /// two frames are tracked.
-    fn predicted_omega(&self) -> DVec3 {
+    /// The angular velocity (camera frame, rad/s) over the last `span` tracked frames (fewer
+    /// when fewer are tracked): `log(R_new R_old⁻¹)/Δt`; `None` before two frames are tracked.
+    fn recent_omega(&self, span: usize) -> Option<DVec3> {
         let n = self.recent_poses.len();
-        let span = self
-            .tuning
-            .rolling_shutter_span
-            .max(1)
-            .min(n.saturating_sub(1));
+        let span = span.max(1).min(n.checked_sub(1)?);
         if span == 0 {
-            return DVec3::ZERO;
+            return None;
         }
         let (t1, new) = self.recent_poses[n - 1];
         let (t0, old) = self.recent_poses[n - 1 - span];
-        if t1 <= t0 {
-            return DVec3::ZERO;
-        }
-        (new * old.inverse()).rotation.log() / (t1 - t0)
+        (t1 > t0).then(|| (new * old.inverse()).rotation.log() / (t1 - t0))
+    }
+
+    /// The angular velocity the next frame is predicted to turn at
+    /// ([`SystemTuning::rolling_shutter_span`]); zero before two frames are tracked.
+    fn predicted_omega(&self) -> DVec3 {
+        self.recent_omega(self.tuning.rolling_shutter_span)
+            .unwrap_or(DVec3::ZERO)
+    }
+
+    /// `frame` rectified for a rolling shutter with `omega` (timed as feature work).
+    fn rectify(&mut self, frame: &Frame, omega: DVec3) -> Frame {
+        let t = Instant::now();
+        let out = rolling_shutter::rectify_frame(frame, omega);
+        self.stages.features += secs_since(t);
+        out
     }
 
     /// The angular velocity up to the newest tracked pose, when rectifying with it instead of
     /// `first` moves some pixel by [`REKEY_MIN_SHIFT_PX`] or more (`|Δω| · max|δ| · f`);
     /// `None` otherwise.
     fn rekey_omega(&self, first: DVec3, timing: &RowTiming, frame: &Frame) -> Option<DVec3> {
-        let n = self.recent_poses.len();
-        if n < 2 {
-            return None;
-        }
-        let ((t0, p0), (t1, p1)) = (self.recent_poses[n - 2], self.recent_poses[n - 1]);
-        if t1 <= t0 {
-            return None;
-        }
-        let omega = (p1 * p0.inverse()).rotation.log() / (t1 - t0);
+        let omega = self.recent_omega(1)?;
         let h = f64::from(frame.size().1);
         let max_offset = timing
             .offset_secs(0.0)
@@ -912,9 +911,7 @@ impl Slam {
         let frame = match frame.rolling_shutter {
             Some(timing) if self.tuning.rolling_shutter => {
                 self.rectified_readout_s = Some(timing.secs_per_row * f64::from(frame.size().1));
-                let t = Instant::now();
-                rectified = rolling_shutter::rectify_frame(frame, first_omega);
-                self.stages.features += secs_since(t);
+                rectified = self.rectify(frame, first_omega);
                 &rectified
             }
             _ => frame,
@@ -1003,9 +1000,7 @@ impl Slam {
             Some(omega) => {
                 // The image is rectified again with the angular velocity measured up to its
                 // own tracked pose (half a frame of lag instead of the prediction's two).
-                let t = Instant::now();
-                rekey = rolling_shutter::rectify_frame(source_frame, omega);
-                self.stages.features += secs_since(t);
+                rekey = self.rectify(source_frame, omega);
                 data = self.prepare(&rekey)?;
                 &rekey
             }
