@@ -483,18 +483,25 @@ impl Plane {
         kernel.iter_mut().for_each(|k| *k /= sum);
         let (w, h) = (self.width, self.height);
         let clamp = |v: isize, n: usize| v.clamp(0, n as isize - 1) as usize;
-        // Horizontal pass.
+        // Horizontal pass, on a copy of the row padded by `radius` replicated edge pixels:
+        // the same sums in the same tap order as clamping every index, but the loop over x
+        // has no branches and vectorises.
         let mut tmp = vec![0.0f32; w * h];
-        tmp.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
-            let src = &self.data[y * w..(y + 1) * w];
-            for (x, out) in row.iter_mut().enumerate() {
-                let mut acc = 0.0;
-                for (t, k) in kernel.iter().enumerate() {
-                    acc += k * src[clamp(x as isize + t as isize - radius, w)];
+        let r = radius as usize;
+        tmp.par_chunks_mut(w).enumerate().for_each_init(
+            || vec![0.0f32; w + 2 * r],
+            |padded, (y, row)| {
+                let src = &self.data[y * w..(y + 1) * w];
+                for (i, p) in padded.iter_mut().enumerate() {
+                    *p = src[clamp(i as isize - radius, w)];
                 }
-                *out = acc;
-            }
-        });
+                for (t, k) in kernel.iter().enumerate() {
+                    for (o, v) in row.iter_mut().zip(&padded[t..t + w]) {
+                        *o += k * v;
+                    }
+                }
+            },
+        );
         // Vertical pass.
         let mut out = vec![0.0f32; w * h];
         out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {

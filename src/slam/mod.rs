@@ -74,6 +74,7 @@
 pub mod output;
 pub mod rolling_shutter;
 pub mod stereo_init;
+pub mod target_cache;
 
 use crate::Trajectory;
 use crate::ba::{self, BaConfig, Camera, DbaProblem, Edge as BaEdge, SensorDepth};
@@ -90,6 +91,7 @@ use glam::{DVec2, DVec3};
 use image::RgbImage;
 use std::sync::Arc;
 use std::time::Instant;
+use target_cache::EdgeKey;
 
 /// Which sensors a run uses.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -216,6 +218,11 @@ pub struct SystemTuning {
     /// mm and 0.97° re-rectifying keyframes only, 14.6 mm and 0.92° re-rectifying every
     /// tracked frame; it costs one more feature extraction per frame).
     pub rolling_shutter_rekey: bool,
+    /// Frontend and backend rounds reuse the update operator's output at a pixel whose
+    /// reprojection moved by at most this many grid cells (both axes) since it was last
+    /// evaluated ([`target_cache`]; weight-free operator only). 0 evaluates every pixel in
+    /// every round. Default [`DEFAULT_REUSE_TOL_CELLS`].
+    pub reuse_tol_cells: f64,
     /// The weight-free operator's settings.
     pub operator: ClassicalConfig,
 }
@@ -246,6 +253,8 @@ pub const DEFAULT_ROLLING_SHUTTER_SPAN: usize = 2;
 /// A tracked rolling-shutter frame is rectified again only when the new angular velocity
 /// moves some pixel by at least this much, input pixels (1/32 of a grid cell at stride 8).
 pub const REKEY_MIN_SHIFT_PX: f64 = 0.25;
+/// Default [`SystemTuning::reuse_tol_cells`], grid cells.
+pub const DEFAULT_REUSE_TOL_CELLS: f64 = 0.05;
 /// Default lost frames in a row before the run stops.
 pub const DEFAULT_MAX_LOST_FRAMES: usize = 10;
 /// [`Slam::backend_name`] on the GPU (the name `summary.json` reports).
@@ -291,6 +300,10 @@ pub fn warp_depth(
     out
 }
 
+/// The lookup coordinate of a pixel whose operator output is reused: beyond
+/// [`crate::corr::FAR_COORD_PX`], so its correlation reads 0 without any work.
+const REUSED_COORD: f32 = 2.0 * crate::corr::FAR_COORD_PX;
+
 /// Inverse depth given to pixels without any depth information (1/m).
 const DEFAULT_DISP: f64 = 0.5;
 
@@ -310,6 +323,7 @@ impl Default for SystemTuning {
             rolling_shutter: true,
             rolling_shutter_span: DEFAULT_ROLLING_SHUTTER_SPAN,
             rolling_shutter_rekey: true,
+            reuse_tol_cells: DEFAULT_REUSE_TOL_CELLS,
             refill: true,
             refill_max_pending: DEFAULT_REFILL_MAX_PENDING,
             operator: ClassicalConfig::default(),
@@ -464,6 +478,10 @@ pub struct Slam {
     /// The GPU backend: every BA and on-the-fly correlation lookup runs there when set
     /// ([`Slam::set_gpu`]); `None` is the CPU backend.
     gpu: Option<Arc<GpuContext>>,
+    /// Operator outputs of the last BA call's edges, for reuse ([`target_cache`]).
+    target_cache: target_cache::TargetCache,
+    /// Pixels the frontend and backend reused and evaluated.
+    target_reuse: target_cache::ReuseCount,
 }
 
 fn secs_since(t: Instant) -> f64 {
@@ -514,6 +532,12 @@ impl Slam {
             ));
         }
         let tuning = config.system;
+        if !(tuning.reuse_tol_cells >= 0.0 && tuning.reuse_tol_cells.is_finite()) {
+            return Err(SlamError::Input(format!(
+                "system.reuse_tol_cells: expected a finite number >= 0 (grid cells), got {}",
+                tuning.reuse_tol_cells
+            )));
+        }
         let extractor = FeatureExtractor::new(&config.features)?;
         let stride = config.features.stride as usize;
         let (gw, gh) = crate::features::grid_size(image_size.0, image_size.1, stride as u32);
@@ -558,6 +582,8 @@ impl Slam {
             backend_proximity_edges: 0,
             prior: None,
             gpu: None,
+            target_cache: target_cache::TargetCache::new(tuning.reuse_tol_cells as f32),
+            target_reuse: target_cache::ReuseCount::default(),
         })
     }
 
@@ -1521,6 +1547,17 @@ impl Slam {
         let ba_config = self.ba_config();
         let gpu_ctx = self.gpu.clone();
         let gpu_corr = self.gpu_corr(gpu_ctx.as_deref())?;
+        let keys: Vec<EdgeKey> = edges
+            .iter()
+            .map(|e| EdgeKey {
+                source_id: self.keyframes[start + e.source].data.frame_id,
+                target_id: self.keyframes[start + e.target].data.frame_id,
+                right: e.target_camera == Camera::Right,
+            })
+            .collect();
+        let reuse_outputs = self.operator.pixelwise() && self.tuning.reuse_tol_cells > 0.0;
+        let mut lookup_coords = Vec::new();
+        let mut op_valid = Vec::new();
         for _ in 0..rounds {
             for (e, edge) in edges.iter().enumerate() {
                 let target_pose = match edge.target_camera {
@@ -1536,7 +1573,26 @@ impl Slam {
                 );
                 self.reproject(start + edge.source, &target_pose, cs, vs);
             }
-            self.corr_alt_into(gpu_corr.as_ref(), &fmaps, &corr_edges, &coords, &mut corr)?;
+            // Pixels whose output is reused skip the lookup (a far coordinate reads 0) and
+            // the operator (invalid for it).
+            let reuse = if reuse_outputs {
+                let reuse = self.target_cache.reusable(&keys, &coords, &valid);
+                lookup_coords.clone_from(&coords);
+                op_valid.clone_from(&valid);
+                for (p, _) in reuse.iter().enumerate().filter(|(_, r)| **r) {
+                    lookup_coords[2 * p] = REUSED_COORD;
+                    lookup_coords[2 * p + 1] = REUSED_COORD;
+                    op_valid[p] = false;
+                }
+                Some(reuse)
+            } else {
+                None
+            };
+            let (lookup, evaluated) = match reuse {
+                Some(_) => (&lookup_coords, &op_valid),
+                None => (&coords, &valid),
+            };
+            self.corr_alt_into(gpu_corr.as_ref(), &fmaps, &corr_edges, lookup, &mut corr)?;
             let images: Vec<EdgeImages> = edges
                 .iter()
                 .map(|e| EdgeImages {
@@ -1562,8 +1618,21 @@ impl Slam {
                     }
                 })
                 .collect();
-            let input = self.update_input(ne, &corr, &coords, &valid, &images, &frames);
-            let out = self.operator.update(&input)?;
+            let input = self.update_input(ne, &corr, &coords, evaluated, &images, &frames);
+            let mut out = self.operator.update(&input)?;
+            if let Some(reuse) = &reuse {
+                let count = self.target_cache.merge(
+                    &keys,
+                    &coords,
+                    &valid,
+                    reuse,
+                    &mut out.delta,
+                    &mut out.weight,
+                    &mut out.eta,
+                );
+                self.target_reuse.reused += count.reused;
+                self.target_reuse.evaluated += count.evaluated;
+            }
             // η per frame: the operator's damping averaged over the edges leaving it.
             let mut eta = vec![0.0f64; m * hw];
             let mut count = vec![0usize; m];
@@ -1632,6 +1701,9 @@ impl Slam {
                     }
                 }
             }
+        }
+        if reuse_outputs {
+            self.target_cache.retain(&keys);
         }
         Ok(())
     }

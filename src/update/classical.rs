@@ -204,6 +204,11 @@ impl UpdateOperator for ClassicalOperator {
         AltLevels::UntilInteriorPeak
     }
 
+    /// Every pixel is handled on its own (module docs), and the operator keeps no state.
+    fn pixelwise(&self) -> bool {
+        true
+    }
+
     fn update(&mut self, input: &UpdateInput<'_>) -> Result<UpdateOutput, UpdateError> {
         let (e, h, w) = (input.edges, input.height, input.width);
         let hw = h * w;

@@ -134,6 +134,14 @@ pub trait UpdateOperator: Send {
     fn alt_levels(&self) -> crate::corr::AltLevels {
         crate::corr::AltLevels::All
     }
+    /// True when a pixel's output depends only on that pixel's inputs (its correlation
+    /// window, reprojection and validity) and the edge's images, not on the other pixels nor
+    /// on earlier calls, so that a caller may evaluate a subset of the pixels and reuse
+    /// earlier outputs for the rest ([`crate::slam`]'s target cache). Default false (the
+    /// learned operator's ConvGRU mixes neighbouring pixels and keeps a hidden state).
+    fn pixelwise(&self) -> bool {
+        false
+    }
 }
 
 pub(crate) fn check_len(
