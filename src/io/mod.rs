@@ -332,6 +332,48 @@ pub trait Dataset: Send + Sync {
     fn ground_truth(&self) -> Option<&Trajectory>;
 }
 
+/// Frames [`for_each_prefetched`] decodes ahead of the consumer.
+pub const PREFETCH_FRAMES: usize = 2;
+
+/// Calls `consume(i, frame)` for every frame of `dataset` in order, while a loader thread
+/// reads and decodes up to [`PREFETCH_FRAMES`] frames ahead (decoding is single-threaded and
+/// would otherwise leave a core idle). `consume` returns false to stop early; the loader then
+/// stops after the frame it is decoding. Returns the seconds `consume`'s caller spent waiting
+/// for frames. The frames arrive in order and are the same as [`Dataset::frame`]'s, so the
+/// run stays deterministic.
+pub fn for_each_prefetched(
+    dataset: &dyn Dataset,
+    mut consume: impl FnMut(usize, Result<Frame, DatasetError>) -> bool,
+) -> f64 {
+    let mut wait_s = 0.0;
+    std::thread::scope(|scope| {
+        let (tx, rx) = std::sync::mpsc::sync_channel(PREFETCH_FRAMES);
+        scope.spawn(move || {
+            for i in 0..dataset.len() {
+                let frame = dataset.frame(i);
+                let failed = frame.is_err();
+                // The consumer stopped: nothing more to load.
+                if tx.send((i, frame)).is_err() || failed {
+                    break;
+                }
+            }
+        });
+        loop {
+            let t = std::time::Instant::now();
+            let Ok((i, frame)) = rx.recv() else {
+                break;
+            };
+            wait_s += t.elapsed().as_secs_f64();
+            if !consume(i, frame) {
+                break;
+            }
+        }
+        // Dropping the receiver ends the loader at its next send.
+        drop(rx);
+    });
+    wait_s
+}
+
 /// Iterates over the frames of a dataset, loading each on demand.
 pub struct FrameIter<'a> {
     dataset: &'a dyn Dataset,

@@ -257,6 +257,13 @@ pub fn crop_depth(d: &DepthMap, c: &CropRect) -> DepthMap {
     }
 }
 
+/// A non-negative weighted sum of u8 values to the nearest u8 (halves up), saturating;
+/// `v + ½` truncated instead of `round` (a libm call on baseline x86-64).
+#[inline(always)]
+fn round_to_u8(v: f32) -> u8 {
+    (v + 0.5) as u8
+}
+
 /// Per output index, the source taps and weights of a 1-D resample from `n_src` to `n_dst`.
 fn axis_taps(n_src: u32, n_dst: u32) -> Vec<Vec<(usize, f32)>> {
     let s = f64::from(n_dst) / f64::from(n_src);
@@ -324,7 +331,7 @@ pub fn resize_rgb(img: &RgbImage, width: u32, height: u32) -> RgbImage {
                     .iter()
                     .map(|&(k, wgt)| wgt * tmp[k * row_len + i])
                     .sum();
-                *o = v.round().clamp(0.0, 255.0) as u8;
+                *o = round_to_u8(v);
             }
         });
     // The buffer has exactly width * height * 3 bytes.
@@ -476,8 +483,9 @@ pub fn remap_bilinear(img: &RgbImage, table: &RemapTable) -> RgbImage {
                 }
                 let u = u.clamp(0.0, max_x);
                 let v = v.clamp(0.0, max_y);
-                let x0 = u.floor() as usize;
-                let y0 = v.floor() as usize;
+                // Non-negative after the clamp: truncation is the floor.
+                let x0 = u as usize;
+                let y0 = v as usize;
                 let x1 = (x0 + 1).min(w as usize - 1);
                 let y1 = (y0 + 1).min(h as usize - 1);
                 let fx = u - x0 as f32;
@@ -489,7 +497,7 @@ pub fn remap_bilinear(img: &RgbImage, table: &RemapTable) -> RgbImage {
                     let top = at(x0, y0, c) * (1.0 - fx) + at(x1, y0, c) * fx;
                     let bot = at(x0, y1, c) * (1.0 - fx) + at(x1, y1, c) * fx;
                     let val = top * (1.0 - fy) + bot * fy;
-                    orow[x * RGB_CHANNELS + c] = val.round().clamp(0.0, 255.0) as u8;
+                    orow[x * RGB_CHANNELS + c] = round_to_u8(val);
                 }
             }
         });
@@ -507,10 +515,12 @@ pub fn remap_depth_nearest(d: &DepthMap, table: &RemapTable) -> DepthMap {
         .for_each(|(y, row)| {
             let trow = &table.src_px[y * table.width as usize..(y + 1) * table.width as usize];
             for (o, p) in row.iter_mut().zip(trow) {
-                let u = p[0].round();
-                let v = p[1].round();
-                if u >= 0.0 && v >= 0.0 && (u as u32) < d.width && (v as u32) < d.height {
-                    *o = d.data[v as usize * d.width as usize + u as usize];
+                // Nearest pixel: `p + ½` truncated, for `p ≥ −½` (the rest is outside).
+                if p[0] >= -0.5 && p[1] >= -0.5 {
+                    let (u, v) = ((p[0] + 0.5) as u32, (p[1] + 0.5) as u32);
+                    if u < d.width && v < d.height {
+                        *o = d.data[v as usize * d.width as usize + u as usize];
+                    }
                 }
             }
         });

@@ -60,7 +60,9 @@ pub struct RunSummary {
     pub fps: f64,
     /// Seconds per stage.
     pub stages: StageSecs,
-    /// Seconds spent reading and decoding input frames.
+    /// Seconds the system waited for input frames: they are read and decoded on a separate
+    /// thread, [`crate::io::PREFETCH_FRAMES`] ahead ([`crate::io::for_each_prefetched`]), so
+    /// this is the decoding time the processing did not hide.
     pub input_s: f64,
     /// Peak resident memory of the process, bytes (Linux `VmHWM`; `None` elsewhere).
     pub peak_rss_bytes: Option<u64>,
@@ -218,27 +220,25 @@ pub fn run_dataset(
     let backend = slam.backend_name().to_string();
     let adapter = slam.gpu().map(|ctx| ctx.info.name.clone());
     let mut stop_reason = None;
-    let mut input_s = 0.0;
-    for i in 0..dataset.len() {
-        let t = Instant::now();
-        let frame = match dataset.frame(i) {
+    let input_s = crate::io::for_each_prefetched(dataset, |i, frame| {
+        let frame = match frame {
             Ok(f) => f,
             Err(e) => {
                 stop_reason = Some(format!("frame {i}: {e}"));
-                break;
+                return false;
             }
         };
-        input_s += t.elapsed().as_secs_f64();
         if let Err(e) = slam.track(&frame) {
             stop_reason = Some(format!("frame {i}: {e}"));
-            break;
+            return false;
         }
         if let Some(reason) = slam.stopped() {
             stop_reason = Some(reason.to_string());
-            break;
+            return false;
         }
         progress(i);
-    }
+        true
+    });
     let result = slam.finish()?;
     let wall_s = started.elapsed().as_secs_f64();
     let alignment = if options.mode == SlamMode::Mono {

@@ -67,8 +67,8 @@ impl Luma {
         if !(x >= 0.0 && y >= 0.0) {
             return None;
         }
-        let x0 = x.floor() as usize;
-        let y0 = y.floor() as usize;
+        let x0 = x as usize;
+        let y0 = y as usize;
         if x0 + 1 >= self.width || y0 + 1 >= self.height {
             return None;
         }
@@ -88,8 +88,9 @@ impl Luma {
         if !(x >= 0.0 && y >= 0.0) || out.len() != s * s {
             return None;
         }
-        let x0 = x.floor() as usize;
-        let y0 = y.floor() as usize;
+        // Non-negative (checked above): truncation is the floor.
+        let x0 = x as usize;
+        let y0 = y as usize;
         if x0 + s >= self.width || y0 + s >= self.height {
             return None;
         }
