@@ -10,6 +10,7 @@ use densa::corr::{
     AltLevels, CorrBackend, CorrConfig, CorrError, CorrPyramid, CorrVariant, CpuCorr, Edge,
     FeatureMaps, bytes_per_edge, choose_variant, peak_is_interior, window_peak,
 };
+use proptest::strategy::Strategy;
 
 /// f32 vs f64 tolerance (mixed relative/absolute, see the module docs).
 const F32_TOL: f64 = 1e-5;
@@ -258,6 +259,50 @@ fn vjp_matches_central_differences_of_a_scalar_loss() {
 }
 
 #[test]
+fn skipped_pixels_are_left_untouched_and_the_rest_unchanged() {
+    let (h, w, d) = (13, 11, 12);
+    let config = CorrConfig::default();
+    let c = config.channels();
+    let feats = reference::random_features(5, 3, h, w, d);
+    let fmaps = FeatureMaps::new(&feats, 3, h, w, d).unwrap();
+    let coords = reference::stress_coords(6, 3, h, w);
+    let cpu = CpuCorr::new(config).unwrap();
+    let full = cpu.lookup_alt(&fmaps, &edges(), &coords).unwrap();
+    let n = edges().len() * h * w;
+    let skip: Vec<bool> = (0..n).map(|p| p % 3 == 1).collect();
+    let mut out = vec![7.0f32; n * c];
+    cpu.lookup_alt_skipping_into(
+        &fmaps,
+        &edges(),
+        &coords,
+        AltLevels::All,
+        Some(&skip),
+        &mut out,
+    )
+    .unwrap();
+    for p in 0..n {
+        let got = &out[p * c..(p + 1) * c];
+        if skip[p] {
+            assert!(got.iter().all(|v| *v == 7.0), "pixel {p} was written");
+        } else {
+            assert_eq!(got, &full[p * c..(p + 1) * c], "pixel {p}");
+        }
+    }
+    // A mask of the wrong length is an error naming it.
+    let err = cpu
+        .lookup_alt_skipping_into(
+            &fmaps,
+            &edges(),
+            &coords,
+            AltLevels::All,
+            Some(&skip[1..]),
+            &mut out,
+        )
+        .unwrap_err();
+    assert!(err.to_string().contains("skip mask"), "{err}");
+}
+
+#[test]
 fn lazy_levels_stop_at_the_first_interior_peak() {
     let (h, w, d) = (13, 11, 12);
     let config = CorrConfig::default();
@@ -316,6 +361,27 @@ fn window_peak_and_interior_test() {
         assert!(!peak_is_interior(k, r), "{k}");
     }
     assert!(peak_is_interior(2 * 7 + 3, 3) && !peak_is_interior(6, 3));
+}
+
+proptest::proptest! {
+    /// The lane-parallel peak search gives the running comparison's answer: the first maximum,
+    /// NaN never winning, `(0, −∞)` when nothing beats −∞.
+    #[test]
+    fn window_peak_is_the_first_maximum(
+        values in proptest::collection::vec(
+            proptest::prop_oneof![
+                (-4i32..4).prop_map(|v| v as f32 * 0.5),
+                proptest::strategy::Just(f32::NAN),
+                proptest::strategy::Just(f32::NEG_INFINITY),
+            ],
+            0..60,
+        )
+    ) {
+        let naive = values.iter().enumerate().fold((0, f32::NEG_INFINITY), |acc, (k, v)| {
+            if *v > acc.1 { (k, *v) } else { acc }
+        });
+        proptest::prop_assert_eq!(window_peak(&values), naive);
+    }
 }
 
 #[test]

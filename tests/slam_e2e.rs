@@ -481,3 +481,29 @@ fn rolling_shutter_rectification_beats_ignoring_it() {
 
 /// Readout of [`rolling_shutter_rectification_beats_ignoring_it`], seconds.
 const RS_TEST_READOUT_S: f64 = 0.1;
+
+/// Reusing the operator's per-pixel outputs between BA rounds (`system.reuse_tol_cells`)
+/// skips most of the correlation and operator work and keeps the accuracy of evaluating
+/// every pixel in every round.
+#[test]
+fn reused_operator_outputs_keep_the_accuracy() {
+    let (every, _d1) = sim_run_with(SlamMode::Rgbd, 40, |c| c.system.reuse_tol_cells = 0.0);
+    let (reused, _d2) = sim_run(SlamMode::Rgbd, 40);
+    let ate = |s: &densa::slam::output::RunSummary| s.accuracy.as_ref().unwrap().ate_rmse_m;
+    let fraction = reused.reused_output_fraction.unwrap();
+    println!(
+        "every pixel: {:.4} m; reused ({:.1} %): {:.4} m",
+        ate(&every),
+        1e2 * fraction,
+        ate(&reused)
+    );
+    assert_eq!(every.reused_output_fraction, None, "0 turns reuse off");
+    assert!(fraction > 0.5, "reused fraction {fraction}");
+    assert!(
+        ate(&reused) < 1.5 * ate(&every) + 1e-3,
+        "ATE {} vs {}",
+        ate(&reused),
+        ate(&every)
+    );
+    assert_eq!(reused.tracked_frames, 40);
+}

@@ -225,12 +225,35 @@ impl CpuCorr {
         levels: AltLevels,
         out: &mut [f32],
     ) -> Result<(), CorrError> {
+        self.lookup_alt_skipping_into(fmaps, edges, coords, levels, None, out)
+    }
+
+    /// [`Self::lookup_alt_levels_into`] that leaves the pixels with `skip[e·H·W + p]` set as
+    /// they are in `out` (not even zeroed): for callers that do not read them.
+    pub fn lookup_alt_skipping_into(
+        &self,
+        fmaps: &FeatureMaps<'_>,
+        edges: &[Edge],
+        coords: &[f32],
+        levels: AltLevels,
+        skip: Option<&[bool]>,
+        out: &mut [f32],
+    ) -> Result<(), CorrError> {
         fmaps.check_edges(edges)?;
         let (h, w, d) = (fmaps.h(), fmaps.w(), fmaps.d());
         let hw = h * w;
         check_coords(coords, edges.len(), h, w)?;
         let c = self.config.channels();
         check_out(out, "alt lookup output", edges.len() * hw, c)?;
+        if let Some(skip) = skip
+            && skip.len() != edges.len() * hw
+        {
+            return Err(CorrError::Shape {
+                what: "alt lookup skip mask",
+                expected: format!("{} values ([E, H, W])", edges.len() * hw),
+                got: format!("{} values", skip.len()),
+            });
+        }
         // Pooled target maps, once per frame used as a target.
         let mut pooled: Vec<Option<Vec<Vec<f32>>>> = vec![None; fmaps.frames()];
         for e in edges {
@@ -248,6 +271,7 @@ impl CpuCorr {
             config,
             levels,
             scale,
+            skip,
         };
         out.par_chunks_mut(c * ALT_PIXELS_PER_TASK)
             .enumerate()
@@ -512,6 +536,8 @@ struct AltJob<'a> {
     config: CorrConfig,
     levels: AltLevels,
     scale: f32,
+    /// Pixels to leave untouched.
+    skip: Option<&'a [bool]>,
 }
 
 /// The on-the-fly windows of the pixels `first..` that `chunk` `[n, C]` holds (global pixel
@@ -527,6 +553,9 @@ fn alt_task(job: &AltJob<'_>, first: usize, chunk: &mut [f32]) {
     let mut grid = [0.0f32; MAX_GRID];
     for (n, out_px) in chunk.chunks_exact_mut(c).enumerate() {
         let global = first + n;
+        if job.skip.is_some_and(|s| s[global]) {
+            continue;
+        }
         let (e, p) = (global / hw, global % hw);
         let edge = job.edges[e];
         let fi = &job.fmaps.frame(edge.i)[p * d..(p + 1) * d];

@@ -336,12 +336,29 @@ pub enum AltLevels {
 /// The index (channel order of the window) and value of the largest entry of one level's
 /// window; the first one wins a tie. `(0, −∞)` for an empty window.
 pub fn window_peak(window: &[f32]) -> (usize, f32) {
-    window
-        .iter()
-        .enumerate()
-        .fold((0, f32::NEG_INFINITY), |acc, (k, v)| {
-            if *v > acc.1 { (k, *v) } else { acc }
-        })
+    // The maximum over independent lanes (vectorises), then its first position: the same
+    // answer as a running `>` comparison, NaN entries never winning.
+    const LANES: usize = 8;
+    let mut lanes = [f32::NEG_INFINITY; LANES];
+    let chunks = window.chunks_exact(LANES);
+    let tail = chunks.remainder();
+    for chunk in chunks {
+        for (m, v) in lanes.iter_mut().zip(chunk) {
+            if *v > *m {
+                *m = *v;
+            }
+        }
+    }
+    let mut peak = f32::NEG_INFINITY;
+    for v in lanes.iter().chain(tail) {
+        if *v > peak {
+            peak = *v;
+        }
+    }
+    match window.iter().position(|v| *v == peak) {
+        Some(k) if peak > f32::NEG_INFINITY => (k, peak),
+        _ => (0, f32::NEG_INFINITY),
+    }
 }
 
 /// Whether window index `best` (of a `(2r+1)²` window in the lookup's channel order) has both

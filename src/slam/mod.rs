@@ -438,6 +438,9 @@ pub struct SlamResult {
     /// The rolling-shutter readout the frames were rectified for (seconds over the delivered
     /// rows), `None` when no frame was rectified.
     pub rolling_shutter_readout_s: Option<f64>,
+    /// Operator outputs the frontend and backend rounds reused and evaluated, pixels
+    /// ([`SystemTuning::reuse_tol_cells`]).
+    pub target_reuse: target_cache::ReuseCount,
 }
 
 /// The SLAM engine: feed frames with [`Slam::track`], then call [`Slam::finish`].
@@ -699,20 +702,22 @@ impl Slam {
     /// given, else the CPU's (the same semantics: [`crate::corr::CorrBackend::lookup_alt`]).
     /// The CPU computes only the levels the operator reads
     /// ([`crate::update::UpdateOperator::alt_levels`]); the GPU computes all of them, which
-    /// gives the operator the same values.
+    /// gives the operator the same values. The CPU leaves the pixels `skip` names untouched
+    /// (the GPU computes them; callers give them far coordinates, which read 0 cheaply).
     fn corr_alt_into(
         &self,
         gpu: Option<&crate::corr::GpuCorr<'_>>,
         fmaps: &FeatureMaps<'_>,
         edges: &[CorrEdge],
         coords: &[f32],
+        skip: Option<&[bool]>,
         out: &mut [f32],
     ) -> Result<(), SlamError> {
         let Some(gpu) = gpu else {
             let levels = self.operator.alt_levels();
             return Ok(self
                 .corr
-                .lookup_alt_levels_into(fmaps, edges, coords, levels, out)?);
+                .lookup_alt_skipping_into(fmaps, edges, coords, levels, skip, out)?);
         };
         use crate::corr::CorrBackend as _;
         let values = gpu.lookup_alt(fmaps, edges, coords)?;
@@ -738,14 +743,17 @@ impl Slam {
     }
 
     /// Bytes the keyframes hold (images, features, depths), plus the frames waiting for the
-    /// refill (at most [`SystemTuning::refill_max_pending`]). Only the newest `video.buffer`
-    /// keyframes keep images and features, so this grows by a few KiB per keyframe beyond
-    /// the buffer (pose, depths and a thumbnail for the point cloud).
+    /// refill (at most [`SystemTuning::refill_max_pending`]) and the operator outputs kept for
+    /// reuse (the last BA's edges). Only the newest `video.buffer` keyframes keep images and
+    /// features, so this grows by a few KiB per keyframe beyond the buffer (pose, depths and
+    /// a thumbnail for the point cloud).
     pub fn memory_bytes(&self) -> usize {
-        self.keyframes
-            .iter()
-            .map(Keyframe::memory_bytes)
-            .sum::<usize>()
+        self.target_cache.memory_bytes()
+            + self
+                .keyframes
+                .iter()
+                .map(Keyframe::memory_bytes)
+                .sum::<usize>()
             + self
                 .pending
                 .iter()
@@ -1289,7 +1297,14 @@ impl Slam {
             if stereo && let Some(rig) = self.rig {
                 self.reproject(r, &(rig * pose), c1, v1);
             }
-            self.corr_alt_into(gpu_corr.as_ref(), &fmaps, &corr_edges, &coords, &mut corr)?;
+            self.corr_alt_into(
+                gpu_corr.as_ref(),
+                &fmaps,
+                &corr_edges,
+                &coords,
+                None,
+                &mut corr,
+            )?;
             let kf_luma = &self.keyframes[r].data.luma;
             let mut images = vec![EdgeImages {
                 source: kf_luma,
@@ -1592,7 +1607,14 @@ impl Slam {
                 Some(_) => (&lookup_coords, &op_valid),
                 None => (&coords, &valid),
             };
-            self.corr_alt_into(gpu_corr.as_ref(), &fmaps, &corr_edges, lookup, &mut corr)?;
+            self.corr_alt_into(
+                gpu_corr.as_ref(),
+                &fmaps,
+                &corr_edges,
+                lookup,
+                reuse.as_deref(),
+                &mut corr,
+            )?;
             let images: Vec<EdgeImages> = edges
                 .iter()
                 .map(|e| EdgeImages {
@@ -1832,6 +1854,7 @@ impl Slam {
             points,
             stages: self.stages,
             rolling_shutter_readout_s: self.rectified_readout_s,
+            target_reuse: self.target_reuse,
         })
     }
 

@@ -83,6 +83,10 @@ pub struct RunSummary {
     /// The rolling-shutter readout the frames were rectified for, seconds over the delivered
     /// rows (`input.readout_s` scaled by the crop); `null` for global-shutter input.
     pub rolling_shutter_readout_s: Option<f64>,
+    /// Fraction of the frontend and backend rounds' operator outputs (valid edge pixels)
+    /// reused from an earlier round instead of evaluated (`system.reuse_tol_cells`); `null`
+    /// when none was reused or evaluated.
+    pub reused_output_fraction: Option<f64>,
 }
 
 /// Peak resident set size from `/proc/self/status` (`VmHWM`), bytes.
@@ -290,6 +294,7 @@ pub fn run_dataset(
         accuracy,
         prior: result.prior.clone(),
         rolling_shutter_readout_s: result.rolling_shutter_readout_s,
+        reused_output_fraction: result.target_reuse.fraction(),
     };
     write_outputs(&options.out, &summary, &result)?;
     Ok((summary, result))
@@ -346,6 +351,12 @@ impl RunSummary {
             self.stages.backend,
             self.stages.refill
         );
+        if let Some(f) = self.reused_output_fraction {
+            s += &format!(
+                "operator outputs reused between BA rounds: {:.1} %\n",
+                1e2 * f
+            );
+        }
         if let Some(r) = self.rolling_shutter_readout_s {
             s += &format!(
                 "rolling shutter: rectified ({:.1} ms readout over the rows used)\n",

@@ -74,12 +74,20 @@ pub struct TargetCache {
 }
 
 /// How many pixels one round reused and evaluated.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
 pub struct ReuseCount {
     /// Pixels whose stored output was reused.
     pub reused: usize,
     /// Valid pixels evaluated afresh.
     pub evaluated: usize,
+}
+
+impl ReuseCount {
+    /// `reused / (reused + evaluated)`; `None` when both are 0.
+    pub fn fraction(&self) -> Option<f64> {
+        let all = self.reused + self.evaluated;
+        (all > 0).then(|| self.reused as f64 / all as f64)
+    }
 }
 
 impl TargetCache {
@@ -104,7 +112,10 @@ impl TargetCache {
             if entry.valid.len() != hw {
                 continue;
             }
-            let (cs, vs) = (&coords[e * 2 * hw..(e + 1) * 2 * hw], &valid[e * hw..(e + 1) * hw]);
+            let (cs, vs) = (
+                &coords[e * 2 * hw..(e + 1) * 2 * hw],
+                &valid[e * hw..(e + 1) * hw],
+            );
             for (k, r) in reuse[e * hw..(e + 1) * hw].iter_mut().enumerate() {
                 *r = vs[k]
                     && entry.valid[k]
@@ -180,7 +191,9 @@ impl TargetCache {
     pub fn memory_bytes(&self) -> usize {
         self.entries
             .values()
-            .map(|e| 4 * (e.coords.len() + e.target.len() + e.weight.len() + e.eta.len()) + e.valid.len())
+            .map(|e| {
+                4 * (e.coords.len() + e.target.len() + e.weight.len() + e.eta.len()) + e.valid.len()
+            })
             .sum()
     }
 }
@@ -207,8 +220,22 @@ mod tests {
         let mut delta = vec![0.5, -0.5, 0.25, 0.25, 0.0, 0.0];
         let mut weight = vec![0.9, 0.9, 0.4, 0.4, 0.0, 0.0];
         let mut eta = vec![1e-3, 2e-3, 0.0];
-        let n = cache.merge(&keys, &coords, &valid, &reuse, &mut delta, &mut weight, &mut eta);
-        assert_eq!(n, ReuseCount { reused: 0, evaluated: 2 });
+        let n = cache.merge(
+            &keys,
+            &coords,
+            &valid,
+            &reuse,
+            &mut delta,
+            &mut weight,
+            &mut eta,
+        );
+        assert_eq!(
+            n,
+            ReuseCount {
+                reused: 0,
+                evaluated: 2
+            }
+        );
         // Pixel 0 moves by 0.04 (reused), pixel 1 by 0.06 (evaluated), pixel 2 was invalid.
         let moved = vec![1.04, 1.0, 2.06, 2.0, 3.0, 3.0];
         let valid2 = vec![true, true, true];
@@ -217,8 +244,22 @@ mod tests {
         let mut delta = vec![9.0, 9.0, 0.1, 0.1, 0.2, 0.2];
         let mut weight = vec![9.0, 9.0, 0.3, 0.3, 0.5, 0.5];
         let mut eta = vec![9.0, 4e-3, 5e-3];
-        let n = cache.merge(&keys, &moved, &valid2, &reuse, &mut delta, &mut weight, &mut eta);
-        assert_eq!(n, ReuseCount { reused: 1, evaluated: 2 });
+        let n = cache.merge(
+            &keys,
+            &moved,
+            &valid2,
+            &reuse,
+            &mut delta,
+            &mut weight,
+            &mut eta,
+        );
+        assert_eq!(
+            n,
+            ReuseCount {
+                reused: 1,
+                evaluated: 2
+            }
+        );
         // The reused pixel keeps its absolute target 1.5, -0.5 + 1.0.
         assert!((delta[0] - (1.5 - 1.04)).abs() < 1e-6 && (delta[1] + 0.5).abs() < 1e-6);
         assert_eq!((weight[0], weight[1], eta[0]), (0.9, 0.9, 1e-3));
@@ -226,7 +267,10 @@ mod tests {
         // Slow drift adds up: pixel 0 is compared with where it was evaluated (1.0), so a
         // further 0.02 (total 0.06) re-evaluates it.
         let drifted = vec![1.06, 1.0, 2.06, 2.0, 3.0, 3.0];
-        assert_eq!(cache.reusable(&keys, &drifted, &valid2), vec![false, true, true]);
+        assert_eq!(
+            cache.reusable(&keys, &drifted, &valid2),
+            vec![false, true, true]
+        );
     }
 
     #[test]
