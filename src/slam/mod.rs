@@ -218,10 +218,13 @@ pub struct SystemTuning {
     /// mm and 0.97° re-rectifying keyframes only, 14.6 mm and 0.92° re-rectifying every
     /// tracked frame; it costs one more feature extraction per frame).
     pub rolling_shutter_rekey: bool,
-    /// Frontend and backend rounds reuse the update operator's output at a pixel whose
-    /// reprojection moved by at most this many grid cells (both axes) since it was last
+    /// Frontend, backend and tracking rounds reuse the update operator's output at a pixel
+    /// whose reprojection moved by at most this many grid cells (both axes) since it was last
     /// evaluated ([`target_cache`]; weight-free operator only). 0 evaluates every pixel in
-    /// every round. Default [`DEFAULT_REUSE_TOL_CELLS`].
+    /// every round. Default [`DEFAULT_REUSE_TOL_CELLS`] (TUM fr1/rpy, 120 frames: rgbd 14.5 mm
+    /// at 5.4 fps evaluating every pixel, 14.6 mm reusing in BA rounds, 14.8 mm at 13.4 fps
+    /// reusing in tracking rounds too, with the other speed-ups of the same change; mono
+    /// 29.7 → 26.6 mm).
     pub reuse_tol_cells: f64,
     /// The weight-free operator's settings.
     pub operator: ClassicalConfig,
@@ -299,10 +302,6 @@ pub fn warp_depth(
     }
     out
 }
-
-/// The lookup coordinate of a pixel whose operator output is reused: beyond
-/// [`crate::corr::FAR_COORD_PX`], so its correlation reads 0 without any work.
-const REUSED_COORD: f32 = 2.0 * crate::corr::FAR_COORD_PX;
 
 /// Inverse depth given to pixels without any depth information (1/m).
 const DEFAULT_DISP: f64 = 0.5;
@@ -441,6 +440,8 @@ pub struct SlamResult {
     /// Operator outputs the frontend and backend rounds reused and evaluated, pixels
     /// ([`SystemTuning::reuse_tol_cells`]).
     pub target_reuse: target_cache::ReuseCount,
+    /// The same for tracking and the refill's re-tracking.
+    pub track_reuse: target_cache::ReuseCount,
 }
 
 /// The SLAM engine: feed frames with [`Slam::track`], then call [`Slam::finish`].
@@ -485,6 +486,21 @@ pub struct Slam {
     target_cache: target_cache::TargetCache,
     /// Pixels the frontend and backend reused and evaluated.
     target_reuse: target_cache::ReuseCount,
+    /// Pixels tracking and the refill reused and evaluated.
+    track_reuse: target_cache::ReuseCount,
+}
+
+/// The lookup's coordinates, the operator's validity and the lookup's skip mask of a round:
+/// `plan`'s when outputs are reused, else the reprojections and their validity.
+fn split_plan<'a>(
+    plan: Option<&'a target_cache::Plan>,
+    coords: &'a [f32],
+    valid: &'a [bool],
+) -> (&'a [f32], &'a [bool], Option<&'a [bool]>) {
+    match plan {
+        Some(p) => (&p.lookup_coords, &p.evaluate, Some(&p.reuse)),
+        None => (coords, valid, None),
+    }
 }
 
 fn secs_since(t: Instant) -> f64 {
@@ -587,6 +603,7 @@ impl Slam {
             gpu: None,
             target_cache: target_cache::TargetCache::new(tuning.reuse_tol_cells as f32),
             target_reuse: target_cache::ReuseCount::default(),
+            track_reuse: target_cache::ReuseCount::default(),
         })
     }
 
@@ -696,6 +713,11 @@ impl Slam {
                 )
             })
             .transpose()?)
+    }
+
+    /// Whether BA and tracking rounds reuse operator outputs ([`target_cache`]).
+    fn reuses_outputs(&self) -> bool {
+        self.operator.pixelwise() && self.tuning.reuse_tol_cells > 0.0
     }
 
     /// The backend's on-the-fly correlation lookup into `out` `[E, H, W, C]`: `gpu`'s when
@@ -1290,6 +1312,18 @@ impl Slam {
         };
         let gpu_ctx = self.gpu.clone();
         let gpu_corr = self.gpu_corr(gpu_ctx.as_deref())?;
+        // Outputs are reused between this call's rounds only: carrying the tracking's outputs
+        // into the refill's re-tracking was measured to cost accuracy (TUM fr1/rpy rgbd 14.8
+        // → 15.3 mm), reusing them within the rounds of one call does not.
+        let reuse_outputs = self.reuses_outputs();
+        let mut cache = target_cache::TargetCache::new(self.tuning.reuse_tol_cells as f32);
+        let keys: Vec<EdgeKey> = (0..n_edges)
+            .map(|e| EdgeKey {
+                source_id: self.keyframes[r].data.frame_id,
+                target_id: data.frame_id,
+                right: e == 1,
+            })
+            .collect();
         for _ in 0..self.tuning.track_iters {
             let (c0, c1) = coords.split_at_mut(hw * 2);
             let (v0, v1) = valid.split_at_mut(hw);
@@ -1297,12 +1331,14 @@ impl Slam {
             if stereo && let Some(rig) = self.rig {
                 self.reproject(r, &(rig * pose), c1, v1);
             }
+            let plan = reuse_outputs.then(|| cache.plan(&keys, &coords, &valid));
+            let (lookup, evaluated, skip) = split_plan(plan.as_ref(), &coords, &valid);
             self.corr_alt_into(
                 gpu_corr.as_ref(),
                 &fmaps,
                 &corr_edges,
-                &coords,
-                None,
+                lookup,
+                skip,
                 &mut corr,
             )?;
             let kf_luma = &self.keyframes[r].data.luma;
@@ -1325,9 +1361,22 @@ impl Slam {
                     context: kf_data.context.as_ref(),
                 })
                 .collect();
-            let input = self.update_input(n_edges, &corr, &coords, &valid, &images, &frames);
-            let out = self.operator.update(&input)?;
-            let mut out = out;
+            let input = self.update_input(n_edges, &corr, &coords, evaluated, &images, &frames);
+            let mut out = self.operator.update(&input)?;
+            if let Some(plan) = &plan {
+                let count = cache.merge(
+                    &keys,
+                    &coords,
+                    &valid,
+                    &plan.reuse,
+                    &mut out.delta,
+                    &mut out.weight,
+                    &mut out.eta,
+                );
+                self.track_reuse.reused += count.reused;
+                self.track_reuse.evaluated += count.evaluated;
+            }
+            // Cells without a depth estimate do not constrain the pose.
             for e in 0..n_edges {
                 for (k, known) in self.keyframes[r].known.iter().enumerate() {
                     if !known {
@@ -1570,9 +1619,7 @@ impl Slam {
                 right: e.target_camera == Camera::Right,
             })
             .collect();
-        let reuse_outputs = self.operator.pixelwise() && self.tuning.reuse_tol_cells > 0.0;
-        let mut lookup_coords = Vec::new();
-        let mut op_valid = Vec::new();
+        let reuse_outputs = self.reuses_outputs();
         for _ in 0..rounds {
             for (e, edge) in edges.iter().enumerate() {
                 let target_pose = match edge.target_camera {
@@ -1590,29 +1637,14 @@ impl Slam {
             }
             // Pixels whose output is reused skip the lookup (a far coordinate reads 0) and
             // the operator (invalid for it).
-            let reuse = if reuse_outputs {
-                let reuse = self.target_cache.reusable(&keys, &coords, &valid);
-                lookup_coords.clone_from(&coords);
-                op_valid.clone_from(&valid);
-                for (p, _) in reuse.iter().enumerate().filter(|(_, r)| **r) {
-                    lookup_coords[2 * p] = REUSED_COORD;
-                    lookup_coords[2 * p + 1] = REUSED_COORD;
-                    op_valid[p] = false;
-                }
-                Some(reuse)
-            } else {
-                None
-            };
-            let (lookup, evaluated) = match reuse {
-                Some(_) => (&lookup_coords, &op_valid),
-                None => (&coords, &valid),
-            };
+            let plan = reuse_outputs.then(|| self.target_cache.plan(&keys, &coords, &valid));
+            let (lookup, evaluated, skip) = split_plan(plan.as_ref(), &coords, &valid);
             self.corr_alt_into(
                 gpu_corr.as_ref(),
                 &fmaps,
                 &corr_edges,
                 lookup,
-                reuse.as_deref(),
+                skip,
                 &mut corr,
             )?;
             let images: Vec<EdgeImages> = edges
@@ -1642,12 +1674,12 @@ impl Slam {
                 .collect();
             let input = self.update_input(ne, &corr, &coords, evaluated, &images, &frames);
             let mut out = self.operator.update(&input)?;
-            if let Some(reuse) = &reuse {
+            if let Some(plan) = &plan {
                 let count = self.target_cache.merge(
                     &keys,
                     &coords,
                     &valid,
-                    reuse,
+                    &plan.reuse,
                     &mut out.delta,
                     &mut out.weight,
                     &mut out.eta,
@@ -1855,6 +1887,7 @@ impl Slam {
             stages: self.stages,
             rolling_shutter_readout_s: self.rectified_readout_s,
             target_reuse: self.target_reuse,
+            track_reuse: self.track_reuse,
         })
     }
 

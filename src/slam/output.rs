@@ -87,6 +87,8 @@ pub struct RunSummary {
     /// reused from an earlier round instead of evaluated (`system.reuse_tol_cells`); `null`
     /// when none was reused or evaluated.
     pub reused_output_fraction: Option<f64>,
+    /// The same for the rounds of tracking a frame (and of the refill's re-tracking).
+    pub tracking_reused_output_fraction: Option<f64>,
 }
 
 /// Peak resident set size from `/proc/self/status` (`VmHWM`), bytes.
@@ -295,6 +297,7 @@ pub fn run_dataset(
         prior: result.prior.clone(),
         rolling_shutter_readout_s: result.rolling_shutter_readout_s,
         reused_output_fraction: result.target_reuse.fraction(),
+        tracking_reused_output_fraction: result.track_reuse.fraction(),
     };
     write_outputs(&options.out, &summary, &result)?;
     Ok((summary, result))
@@ -353,8 +356,9 @@ impl RunSummary {
         );
         if let Some(f) = self.reused_output_fraction {
             s += &format!(
-                "operator outputs reused between BA rounds: {:.1} %\n",
-                1e2 * f
+                "operator outputs reused: {:.1} % in BA rounds, {:.1} % in tracking\n",
+                1e2 * f,
+                1e2 * self.tracking_reused_output_fraction.unwrap_or(0.0)
             );
         }
         if let Some(r) = self.rolling_shutter_readout_s {

@@ -20,8 +20,11 @@
 //! The stored reprojection is the one of the last evaluation, not of the last round, so a
 //! pixel that drifts slowly is re-evaluated once the drift adds up to `τ`.
 //!
-//! The cache only holds the edges of the last BA call ([`TargetCache::retain`]), so its size is
-//! bounded by the largest window's edges (about 34 kB per edge at a 40 x 30 grid).
+//! The system keeps one cache for the frontend and backend, which holds only the edges of the
+//! last BA call ([`TargetCache::retain`]), so its size is bounded by the largest window's edges
+//! (about 34 kB per edge at a 40 x 30 grid); tracking a frame uses a cache of its own for the
+//! rounds of that call. Measured on TUM fr1/rpy (rgbd, 120 frames): 88 % of the BA rounds'
+//! pixel outputs and 54 % of the tracking rounds' are reused.
 //! Deterministic: entries are found by key, never iterated in hash order.
 
 use std::collections::HashMap;
@@ -71,6 +74,23 @@ impl Entry {
 pub struct TargetCache {
     tolerance: f32,
     entries: HashMap<EdgeKey, Entry>,
+}
+
+/// The lookup coordinate of a pixel whose output is reused: beyond
+/// [`crate::corr::FAR_COORD_PX`], so a backend that computes every pixel reads 0 there
+/// cheaply.
+pub const REUSED_COORD: f32 = 2.0 * crate::corr::FAR_COORD_PX;
+
+/// One round's split of the pixels into reused and evaluated ones ([`TargetCache::plan`]).
+#[derive(Clone, Debug)]
+pub struct Plan {
+    /// `[E·H·W]` pixels whose stored output is reused (the lookup may skip them).
+    pub reuse: Vec<bool>,
+    /// `[E, H·W, 2]` the reprojections, [`REUSED_COORD`] at reused pixels: the correlation
+    /// lookup's input.
+    pub lookup_coords: Vec<f32>,
+    /// `[E·H·W]` valid and not reused: the operator's validity.
+    pub evaluate: Vec<bool>,
 }
 
 /// How many pixels one round reused and evaluated.
@@ -124,6 +144,23 @@ impl TargetCache {
             }
         }
         reuse
+    }
+
+    /// [`Self::reusable`] with the lookup's coordinates and the operator's validity.
+    pub fn plan(&self, keys: &[EdgeKey], coords: &[f32], valid: &[bool]) -> Plan {
+        let reuse = self.reusable(keys, coords, valid);
+        let mut lookup_coords = coords.to_vec();
+        let mut evaluate = valid.to_vec();
+        for (p, _) in reuse.iter().enumerate().filter(|(_, r)| **r) {
+            lookup_coords[2 * p] = REUSED_COORD;
+            lookup_coords[2 * p + 1] = REUSED_COORD;
+            evaluate[p] = false;
+        }
+        Plan {
+            reuse,
+            lookup_coords,
+            evaluate,
+        }
     }
 
     /// Completes a round's operator output: reused pixels (`reuse`) get the stored target,
