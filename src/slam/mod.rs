@@ -27,6 +27,13 @@
 //!    mono, 100 frames: 36.3 → 8.9 mm); the frames wait with their data, at most
 //!    [`SystemTuning::refill_max_pending`].
 //!
+//! ## Reusing the operator's outputs
+//! With a pixel-wise operator (the weight-free one) a frontend, backend or tracking round
+//! evaluates only the pixels whose reprojection moved by more than
+//! [`SystemTuning::reuse_tol_cells`] since they were last evaluated; the others keep their
+//! target, confidence and damping ([`target_cache`]). The frontend and backend share one
+//! cache keyed by the edges' frame ids; tracking a frame keeps one for its own rounds.
+//!
 //! ## Depth time offset
 //! TUM's Kinect depth is captured up to 20 ms away from its image; with
 //! [`SystemTuning::depth_time_sync`] the depth map is moved to the image time
@@ -490,19 +497,6 @@ pub struct Slam {
     track_reuse: target_cache::ReuseCount,
 }
 
-/// The lookup's coordinates, the operator's validity and the lookup's skip mask of a round:
-/// `plan`'s when outputs are reused, else the reprojections and their validity.
-fn split_plan<'a>(
-    plan: Option<&'a target_cache::Plan>,
-    coords: &'a [f32],
-    valid: &'a [bool],
-) -> (&'a [f32], &'a [bool], Option<&'a [bool]>) {
-    match plan {
-        Some(p) => (&p.lookup_coords, &p.evaluate, Some(&p.reuse)),
-        None => (coords, valid, None),
-    }
-}
-
 fn secs_since(t: Instant) -> f64 {
     t.elapsed().as_secs_f64()
 }
@@ -718,6 +712,32 @@ impl Slam {
     /// Whether BA and tracking rounds reuse operator outputs ([`target_cache`]).
     fn reuses_outputs(&self) -> bool {
         self.operator.pixelwise() && self.tuning.reuse_tol_cells > 0.0
+    }
+
+    /// One round's correlation lookup at `coords` into `corr`. With a `cache`, the pixels
+    /// whose outputs it can reuse skip the lookup (the CPU leaves them untouched, the GPU
+    /// reads 0 at their far coordinates) and the returned plan says which pixels the operator
+    /// must evaluate; without one every pixel is looked up.
+    #[allow(clippy::too_many_arguments)]
+    fn lookup_round(
+        &self,
+        cache: Option<&target_cache::TargetCache>,
+        keys: &[EdgeKey],
+        gpu: Option<&crate::corr::GpuCorr<'_>>,
+        fmaps: &FeatureMaps<'_>,
+        edges: &[CorrEdge],
+        coords: &[f32],
+        valid: &[bool],
+        corr: &mut [f32],
+    ) -> Result<Option<target_cache::Plan>, SlamError> {
+        let plan = cache.map(|c| c.plan(keys, coords, valid));
+        match &plan {
+            Some(p) => {
+                self.corr_alt_into(gpu, fmaps, edges, &p.lookup_coords, Some(&p.reuse), corr)?
+            }
+            None => self.corr_alt_into(gpu, fmaps, edges, coords, None, corr)?,
+        }
+        Ok(plan)
     }
 
     /// The backend's on-the-fly correlation lookup into `out` `[E, H, W, C]`: `gpu`'s when
@@ -1331,16 +1351,17 @@ impl Slam {
             if stereo && let Some(rig) = self.rig {
                 self.reproject(r, &(rig * pose), c1, v1);
             }
-            let plan = reuse_outputs.then(|| cache.plan(&keys, &coords, &valid));
-            let (lookup, evaluated, skip) = split_plan(plan.as_ref(), &coords, &valid);
-            self.corr_alt_into(
+            let plan = self.lookup_round(
+                reuse_outputs.then_some(&cache),
+                &keys,
                 gpu_corr.as_ref(),
                 &fmaps,
                 &corr_edges,
-                lookup,
-                skip,
+                &coords,
+                &valid,
                 &mut corr,
             )?;
+            let evaluated = plan.as_ref().map_or(&valid[..], |p| &p.evaluate[..]);
             let kf_luma = &self.keyframes[r].data.luma;
             let mut images = vec![EdgeImages {
                 source: kf_luma,
@@ -1364,17 +1385,7 @@ impl Slam {
             let input = self.update_input(n_edges, &corr, &coords, evaluated, &images, &frames);
             let mut out = self.operator.update(&input)?;
             if let Some(plan) = &plan {
-                let count = cache.merge(
-                    &keys,
-                    &coords,
-                    &valid,
-                    &plan.reuse,
-                    &mut out.delta,
-                    &mut out.weight,
-                    &mut out.eta,
-                );
-                self.track_reuse.reused += count.reused;
-                self.track_reuse.evaluated += count.evaluated;
+                self.track_reuse += cache.complete(&keys, &coords, &valid, plan, &mut out);
             }
             // Cells without a depth estimate do not constrain the pose.
             for e in 0..n_edges {
@@ -1635,18 +1646,17 @@ impl Slam {
                 );
                 self.reproject(start + edge.source, &target_pose, cs, vs);
             }
-            // Pixels whose output is reused skip the lookup (a far coordinate reads 0) and
-            // the operator (invalid for it).
-            let plan = reuse_outputs.then(|| self.target_cache.plan(&keys, &coords, &valid));
-            let (lookup, evaluated, skip) = split_plan(plan.as_ref(), &coords, &valid);
-            self.corr_alt_into(
+            let plan = self.lookup_round(
+                reuse_outputs.then_some(&self.target_cache),
+                &keys,
                 gpu_corr.as_ref(),
                 &fmaps,
                 &corr_edges,
-                lookup,
-                skip,
+                &coords,
+                &valid,
                 &mut corr,
             )?;
+            let evaluated = plan.as_ref().map_or(&valid[..], |p| &p.evaluate[..]);
             let images: Vec<EdgeImages> = edges
                 .iter()
                 .map(|e| EdgeImages {
@@ -1675,17 +1685,9 @@ impl Slam {
             let input = self.update_input(ne, &corr, &coords, evaluated, &images, &frames);
             let mut out = self.operator.update(&input)?;
             if let Some(plan) = &plan {
-                let count = self.target_cache.merge(
-                    &keys,
-                    &coords,
-                    &valid,
-                    &plan.reuse,
-                    &mut out.delta,
-                    &mut out.weight,
-                    &mut out.eta,
-                );
-                self.target_reuse.reused += count.reused;
-                self.target_reuse.evaluated += count.evaluated;
+                self.target_reuse += self
+                    .target_cache
+                    .complete(&keys, &coords, &valid, plan, &mut out);
             }
             // η per frame: the operator's damping averaged over the edges leaving it.
             let mut eta = vec![0.0f64; m * hw];

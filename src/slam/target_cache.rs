@@ -102,6 +102,13 @@ pub struct ReuseCount {
     pub evaluated: usize,
 }
 
+impl std::ops::AddAssign for ReuseCount {
+    fn add_assign(&mut self, other: Self) {
+        self.reused += other.reused;
+        self.evaluated += other.evaluated;
+    }
+}
+
 impl ReuseCount {
     /// `reused / (reused + evaluated)`; `None` when both are 0.
     pub fn fraction(&self) -> Option<f64> {
@@ -206,6 +213,26 @@ impl TargetCache {
             }
         }
         count
+    }
+
+    /// [`Self::merge`] of a round's [`Plan`] into the operator's output.
+    pub fn complete(
+        &mut self,
+        keys: &[EdgeKey],
+        coords: &[f32],
+        valid: &[bool],
+        plan: &Plan,
+        out: &mut crate::update::UpdateOutput,
+    ) -> ReuseCount {
+        self.merge(
+            keys,
+            coords,
+            valid,
+            &plan.reuse,
+            &mut out.delta,
+            &mut out.weight,
+            &mut out.eta,
+        )
     }
 
     /// Drops every edge not in `keys` (call after a BA with that BA's edges).
