@@ -465,6 +465,30 @@ fn lattice_sites(m: usize) -> Vec<[f32; 2]> {
     pts.into_iter().take(m).map(|p| p.2).collect()
 }
 
+/// `row[x] += k · src[x]` for each tap `(k, src)` in order, four taps per sweep over the row:
+/// every element gets the same multiplications and additions in the same order as with one
+/// sweep per tap (bit-identical), with a quarter of the loads and stores of `row`.
+#[inline(always)]
+fn accumulate_taps(row: &mut [f32], taps: &[(f32, &[f32])]) {
+    let mut groups = taps.chunks_exact(4);
+    for g in groups.by_ref() {
+        let [(k0, s0), (k1, s1), (k2, s2), (k3, s3)] = [g[0], g[1], g[2], g[3]];
+        for ((((o, a), b), c), d) in row.iter_mut().zip(s0).zip(s1).zip(s2).zip(s3) {
+            let mut v = *o;
+            v += k0 * a;
+            v += k1 * b;
+            v += k2 * c;
+            v += k3 * d;
+            *o = v;
+        }
+    }
+    for (k, src) in groups.remainder() {
+        for (o, v) in row.iter_mut().zip(*src) {
+            *o += k * v;
+        }
+    }
+}
+
 /// A row-major f32 image plane.
 struct Plane {
     width: usize,
@@ -495,23 +519,26 @@ impl Plane {
                 for (i, p) in padded.iter_mut().enumerate() {
                     *p = src[clamp(i as isize - radius, w)];
                 }
-                for (t, k) in kernel.iter().enumerate() {
-                    for (o, v) in row.iter_mut().zip(&padded[t..t + w]) {
-                        *o += k * v;
-                    }
-                }
+                let taps: Vec<(f32, &[f32])> = kernel
+                    .iter()
+                    .enumerate()
+                    .map(|(t, k)| (*k, &padded[t..t + w]))
+                    .collect();
+                accumulate_taps(row, &taps);
             },
         );
         // Vertical pass.
         let mut out = vec![0.0f32; w * h];
         out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
-            for (t, k) in kernel.iter().enumerate() {
-                let sy = clamp(y as isize + t as isize - radius, h);
-                let src = &tmp[sy * w..(sy + 1) * w];
-                for (o, v) in row.iter_mut().zip(src) {
-                    *o += k * v;
-                }
-            }
+            let taps: Vec<(f32, &[f32])> = kernel
+                .iter()
+                .enumerate()
+                .map(|(t, k)| {
+                    let sy = clamp(y as isize + t as isize - radius, h);
+                    (*k, &tmp[sy * w..(sy + 1) * w])
+                })
+                .collect();
+            accumulate_taps(row, &taps);
         });
         Plane {
             width: w,
@@ -586,6 +613,54 @@ mod tests {
         // Symmetric footprint: the offsets sum to zero.
         let (sx, sy) = s32.iter().fold((0.0, 0.0), |a, p| (a.0 + p[0], a.1 + p[1]));
         assert!(sx.abs() < 1e-6 && sy.abs() < 1e-6);
+    }
+
+    #[test]
+    fn blur_is_bit_identical_to_clamped_per_tap_sums() {
+        // The padded, four-taps-per-sweep passes against the plain definition: per output,
+        // Σ_t k_t · src[clamp(i + t − r)] accumulated from 0 in tap order, rows then columns.
+        let (w, h) = (37usize, 23usize);
+        let data: Vec<f32> = (0..w * h)
+            .map(|i| ((i * 7919 % 251) as f32 / 251.0).sin())
+            .collect();
+        let p = Plane {
+            width: w,
+            height: h,
+            data,
+        };
+        for sigma in [0.7f32, 2.0, 4.0, 12.0] {
+            let got = p.blur(sigma);
+            let radius = (GAUSS_TRUNCATE_SIGMAS * sigma).ceil().max(1.0) as isize;
+            let mut kernel: Vec<f32> = (-radius..=radius)
+                .map(|i| (-(i * i) as f32 / (2.0 * sigma * sigma)).exp())
+                .collect();
+            let sum: f32 = kernel.iter().sum();
+            kernel.iter_mut().for_each(|k| *k /= sum);
+            let c = |v: isize, n: usize| v.clamp(0, n as isize - 1) as usize;
+            let mut tmp = vec![0.0f32; w * h];
+            for y in 0..h {
+                for x in 0..w {
+                    let mut acc = 0.0f32;
+                    for (t, k) in kernel.iter().enumerate() {
+                        acc += k * p.data[y * w + c(x as isize + t as isize - radius, w)];
+                    }
+                    tmp[y * w + x] = acc;
+                }
+            }
+            for y in 0..h {
+                for x in 0..w {
+                    let mut acc = 0.0f32;
+                    for (t, k) in kernel.iter().enumerate() {
+                        acc += k * tmp[c(y as isize + t as isize - radius, h) * w + x];
+                    }
+                    assert_eq!(
+                        got.data[y * w + x].to_bits(),
+                        acc.to_bits(),
+                        "σ {sigma} ({x}, {y})"
+                    );
+                }
+            }
+        }
     }
 
     #[test]
