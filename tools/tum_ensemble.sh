@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# The TUM fr1/rpy figures at three rolling-shutter readouts (29, 30, 31 ms), rgbd and mono.
+#
+# A single run is deterministic but chaotic: a change far below anything visible (a 1e-3 px
+# change of the rectification map) moved mono from 26.6 to 31.1 mm. Judge a change that is
+# not bit-identical by all six runs, not by one.
+#
+# Usage: tools/tum_ensemble.sh [DATA_DIR] [OUT_DIR]   (after `cargo build --release`)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+data="${1:-${DENSA_DATA:-../shared/data}}/tum_rgbd_fr1_rpy"
+out="${2:-out/tum_ensemble}"
+mkdir -p "$out"
+for mode in rgbd mono; do
+  for readout in 0.029 0.030 0.031; do
+    cfg="$out/readout_$readout.toml"
+    printf '[input]\nreadout_s = %s\n' "$readout" > "$cfg"
+    dir="$out/$mode-$readout"
+    ./target/release/densa run "$data" --format tum --mode "$mode" --stride 1 -q --backend cpu \
+      --config "$cfg" --out "$dir" > /dev/null
+    python3 - "$dir/summary.json" "$mode" "$readout" <<'PY'
+import json, sys
+s = json.load(open(sys.argv[1]))
+a = s["accuracy"]
+print(f"{sys.argv[2]:>4} readout {sys.argv[3]} s: ATE {1e3 * a['ate_rmse_m']:.1f} mm "
+      f"({a['alignment']}), rotation {a['rotation_rmse_deg_orientation_aligned']:.2f} deg, "
+      f"{s['fps']:.1f} fps, tracked {s['tracked_frames']}/{s['frames']}")
+PY
+  done
+done
