@@ -465,14 +465,15 @@ fn lattice_sites(m: usize) -> Vec<[f32; 2]> {
     pts.into_iter().take(m).map(|p| p.2).collect()
 }
 
-/// `row[x] += k · src[x]` for each tap `(k, src)` in order, four taps per sweep over the row:
-/// every element gets the same multiplications and additions in the same order as with one
-/// sweep per tap (bit-identical), with a quarter of the loads and stores of `row`.
+/// `row[x] += kernel[t] · src(t)[x]` for each tap `t` in order, four taps per sweep over the
+/// row: every element gets the same multiplications and additions in the same order as with
+/// one sweep per tap (bit-identical), with a quarter of the loads and stores of `row`.
 #[inline(always)]
-fn accumulate_taps(row: &mut [f32], taps: &[(f32, &[f32])]) {
-    let mut groups = taps.chunks_exact(4);
-    for g in groups.by_ref() {
-        let [(k0, s0), (k1, s1), (k2, s2), (k3, s3)] = [g[0], g[1], g[2], g[3]];
+fn accumulate_taps<'a>(row: &mut [f32], kernel: &[f32], src: impl Fn(usize) -> &'a [f32]) {
+    let full = kernel.len() - kernel.len() % 4;
+    for t in (0..full).step_by(4) {
+        let [k0, k1, k2, k3] = [kernel[t], kernel[t + 1], kernel[t + 2], kernel[t + 3]];
+        let (s0, s1, s2, s3) = (src(t), src(t + 1), src(t + 2), src(t + 3));
         for ((((o, a), b), c), d) in row.iter_mut().zip(s0).zip(s1).zip(s2).zip(s3) {
             let mut v = *o;
             v += k0 * a;
@@ -482,11 +483,23 @@ fn accumulate_taps(row: &mut [f32], taps: &[(f32, &[f32])]) {
             *o = v;
         }
     }
-    for (k, src) in groups.remainder() {
-        for (o, v) in row.iter_mut().zip(*src) {
+    for (t, k) in kernel.iter().enumerate().skip(full) {
+        for (o, v) in row.iter_mut().zip(src(t)) {
             *o += k * v;
         }
     }
+}
+
+/// The normalised Gaussian of `sigma` truncated at [`GAUSS_TRUNCATE_SIGMAS`] (at least one
+/// tap each side): its radius and its `2 · radius + 1` taps.
+fn gaussian_kernel(sigma: f32) -> (isize, Vec<f32>) {
+    let radius = (GAUSS_TRUNCATE_SIGMAS * sigma).ceil().max(1.0) as isize;
+    let mut kernel: Vec<f32> = (-radius..=radius)
+        .map(|i| (-(i * i) as f32 / (2.0 * sigma * sigma)).exp())
+        .collect();
+    let sum: f32 = kernel.iter().sum();
+    kernel.iter_mut().for_each(|k| *k /= sum);
+    (radius, kernel)
 }
 
 /// A row-major f32 image plane.
@@ -499,12 +512,7 @@ struct Plane {
 impl Plane {
     /// Separable Gaussian blur, truncated at [`GAUSS_TRUNCATE_SIGMAS`], edges replicated.
     fn blur(&self, sigma: f32) -> Plane {
-        let radius = (GAUSS_TRUNCATE_SIGMAS * sigma).ceil().max(1.0) as isize;
-        let mut kernel: Vec<f32> = (-radius..=radius)
-            .map(|i| (-(i * i) as f32 / (2.0 * sigma * sigma)).exp())
-            .collect();
-        let sum: f32 = kernel.iter().sum();
-        kernel.iter_mut().for_each(|k| *k /= sum);
+        let (radius, kernel) = gaussian_kernel(sigma);
         let (w, h) = (self.width, self.height);
         let clamp = |v: isize, n: usize| v.clamp(0, n as isize - 1) as usize;
         // Horizontal pass, on a copy of the row padded by `radius` replicated edge pixels:
@@ -519,26 +527,17 @@ impl Plane {
                 for (i, p) in padded.iter_mut().enumerate() {
                     *p = src[clamp(i as isize - radius, w)];
                 }
-                let taps: Vec<(f32, &[f32])> = kernel
-                    .iter()
-                    .enumerate()
-                    .map(|(t, k)| (*k, &padded[t..t + w]))
-                    .collect();
-                accumulate_taps(row, &taps);
+                let padded = &padded[..];
+                accumulate_taps(row, &kernel, |t| &padded[t..t + w]);
             },
         );
         // Vertical pass.
         let mut out = vec![0.0f32; w * h];
         out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
-            let taps: Vec<(f32, &[f32])> = kernel
-                .iter()
-                .enumerate()
-                .map(|(t, k)| {
-                    let sy = clamp(y as isize + t as isize - radius, h);
-                    (*k, &tmp[sy * w..(sy + 1) * w])
-                })
-                .collect();
-            accumulate_taps(row, &taps);
+            accumulate_taps(row, &kernel, |t| {
+                let sy = clamp(y as isize + t as isize - radius, h);
+                &tmp[sy * w..(sy + 1) * w]
+            });
         });
         Plane {
             width: w,
@@ -630,12 +629,7 @@ mod tests {
         };
         for sigma in [0.7f32, 2.0, 4.0, 12.0] {
             let got = p.blur(sigma);
-            let radius = (GAUSS_TRUNCATE_SIGMAS * sigma).ceil().max(1.0) as isize;
-            let mut kernel: Vec<f32> = (-radius..=radius)
-                .map(|i| (-(i * i) as f32 / (2.0 * sigma * sigma)).exp())
-                .collect();
-            let sum: f32 = kernel.iter().sum();
-            kernel.iter_mut().for_each(|k| *k /= sum);
+            let (radius, kernel) = gaussian_kernel(sigma);
             let c = |v: isize, n: usize| v.clamp(0, n as isize - 1) as usize;
             let mut tmp = vec![0.0f32; w * h];
             for y in 0..h {

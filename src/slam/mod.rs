@@ -731,12 +731,11 @@ impl Slam {
         corr: &mut [f32],
     ) -> Result<Option<target_cache::Plan>, SlamError> {
         let plan = cache.map(|c| c.plan(keys, coords, valid));
-        match &plan {
-            Some(p) => {
-                self.corr_alt_into(gpu, fmaps, edges, &p.lookup_coords, Some(&p.reuse), corr)?
-            }
-            None => self.corr_alt_into(gpu, fmaps, edges, coords, None, corr)?,
-        }
+        let (lookup, skip) = match &plan {
+            Some(p) => (&p.lookup_coords[..], Some(&p.reuse[..])),
+            None => (coords, None),
+        };
+        self.corr_alt_into(gpu, fmaps, edges, lookup, skip, corr)?;
         Ok(plan)
     }
 
