@@ -240,6 +240,54 @@ impl CpuCorr {
         out: &mut [f32],
     ) -> Result<(), CorrError> {
         fmaps.check_edges(edges)?;
+        let pooled = self.pool_targets(fmaps, edges);
+        self.lookup_alt_pooled_into(fmaps, edges, &pooled, coords, levels, skip, out)
+    }
+
+    /// The pooled maps (levels `1..levels`) of every frame that is some edge's target, the
+    /// frames in parallel. Pooling depends on the feature maps only, so a caller that looks up
+    /// the same `fmaps` in several rounds pools once ([`Self::lookup_alt_pooled_into`]).
+    /// Edges with an out-of-range target are ignored here (the lookup reports them).
+    pub fn pool_targets(&self, fmaps: &FeatureMaps<'_>, edges: &[Edge]) -> PooledTargets {
+        let (h, w, d) = (fmaps.h(), fmaps.w(), fmaps.d());
+        let mut targets: Vec<usize> = edges
+            .iter()
+            .map(|e| e.j)
+            .filter(|&j| j < fmaps.frames())
+            .collect();
+        targets.sort_unstable();
+        targets.dedup();
+        let levels = self.config.levels;
+        let maps: Vec<(usize, Vec<Vec<f32>>)> = targets
+            .par_iter()
+            .map(|&j| (j, pool_fmap(fmaps.frame(j), h, w, d, levels)))
+            .collect();
+        let mut frames = vec![None; fmaps.frames()];
+        for (j, m) in maps {
+            frames[j] = Some(m);
+        }
+        PooledTargets {
+            shape: (fmaps.frames(), h, w, d),
+            levels,
+            frames,
+        }
+    }
+
+    /// [`Self::lookup_alt_skipping_into`] with the target maps pooled beforehand by
+    /// [`Self::pool_targets`] for the same `fmaps` (checked: shape, levels, and every edge's
+    /// target pooled). The output is the same.
+    #[allow(clippy::too_many_arguments)]
+    pub fn lookup_alt_pooled_into(
+        &self,
+        fmaps: &FeatureMaps<'_>,
+        edges: &[Edge],
+        pooled: &PooledTargets,
+        coords: &[f32],
+        levels: AltLevels,
+        skip: Option<&[bool]>,
+        out: &mut [f32],
+    ) -> Result<(), CorrError> {
+        fmaps.check_edges(edges)?;
         let (h, w, d) = (fmaps.h(), fmaps.w(), fmaps.d());
         let hw = h * w;
         check_coords(coords, edges.len(), h, w)?;
@@ -254,12 +302,26 @@ impl CpuCorr {
                 got: format!("{} values", skip.len()),
             });
         }
-        // Pooled target maps, once per frame used as a target.
-        let mut pooled: Vec<Option<Vec<Vec<f32>>>> = vec![None; fmaps.frames()];
-        for e in edges {
-            if pooled[e.j].is_none() {
-                pooled[e.j] = Some(pool_fmap(fmaps.frame(e.j), h, w, d, self.config.levels));
-            }
+        if pooled.shape != (fmaps.frames(), h, w, d) || pooled.levels != self.config.levels {
+            return Err(CorrError::Shape {
+                what: "pooled target maps",
+                expected: format!(
+                    "{} frames of {h}x{w}x{d}, {} levels",
+                    fmaps.frames(),
+                    self.config.levels
+                ),
+                got: format!(
+                    "{} frames of {}x{}x{}, {} levels",
+                    pooled.shape.0, pooled.shape.1, pooled.shape.2, pooled.shape.3, pooled.levels
+                ),
+            });
+        }
+        if let Some(e) = edges.iter().find(|e| pooled.frames[e.j].is_none()) {
+            return Err(CorrError::Shape {
+                what: "pooled target maps",
+                expected: format!("frame {} pooled (a target)", e.j),
+                got: "not pooled".into(),
+            });
         }
         let scale = fmaps.scale();
         let config = self.config;
@@ -267,7 +329,7 @@ impl CpuCorr {
             fmaps,
             edges,
             coords,
-            pooled: &pooled,
+            pooled: &pooled.frames,
             config,
             levels,
             scale,
@@ -499,25 +561,24 @@ fn pool_level(src: &CorrLevel, dst: &mut CorrLevel) {
         });
 }
 
-/// Average-pools one `[h, w, d]` map into `levels` maps `[h >> k, w >> k, d]` (2×2 cascade
-/// with floor sizes, the same arithmetic order as `pool_level`).
+/// Average-pools one `[h, w, d]` map into the `levels − 1` maps `[h >> k, w >> k, d]`,
+/// `k = 1..levels` (2×2 cascade with floor sizes, the same arithmetic order as `pool_level`);
+/// level 0, the map itself, is not copied.
 pub fn pool_fmap(fmap: &[f32], h: usize, w: usize, d: usize, levels: usize) -> Vec<Vec<f32>> {
-    let mut out: Vec<Vec<f32>> = Vec::with_capacity(levels);
-    out.push(fmap.to_vec());
+    let mut out: Vec<Vec<f32>> = Vec::with_capacity(levels.saturating_sub(1));
     for k in 1..levels {
         let (hp, wp) = level_shape(h, w, k - 1);
         let (h2, w2) = level_shape(h, w, k);
-        let prev = &out[k - 1];
-        let mut next = vec![0.0f32; h2 * w2 * d];
+        let prev: &[f32] = if k == 1 { fmap } else { &out[k - 2] };
+        let mut next = Vec::with_capacity(h2 * w2 * d);
         for y in 0..h2 {
             for x in 0..w2 {
                 let at = |yy: usize, xx: usize| &prev[(yy * wp + xx) * d..(yy * wp + xx + 1) * d];
                 let (a, b) = (at(2 * y, 2 * x), at(2 * y, 2 * x + 1));
                 let (c, e) = (at(2 * y + 1, 2 * x), at(2 * y + 1, 2 * x + 1));
-                let o = &mut next[(y * w2 + x) * d..(y * w2 + x + 1) * d];
-                for ch in 0..d {
-                    o[ch] = 0.25 * ((a[ch] + b[ch]) + (c[ch] + e[ch]));
-                }
+                next.extend(
+                    (0..d).map(|ch| 0.25 * ((a[ch] + b[ch]) + (c[ch] + e[ch]))),
+                );
             }
         }
         debug_assert!(hp >= 2 * h2 && wp >= 2 * w2);
@@ -526,12 +587,36 @@ pub fn pool_fmap(fmap: &[f32], h: usize, w: usize, d: usize, levels: usize) -> V
     out
 }
 
+/// The `2^k`-pooled maps of the frames that are targets of an on-the-fly lookup
+/// ([`CpuCorr::pool_targets`]); level 0 is the frame's own map and is not copied.
+#[derive(Clone, Debug)]
+pub struct PooledTargets {
+    /// `(frames, H, W, D)` of the feature maps pooled.
+    shape: (usize, usize, usize, usize),
+    /// Pyramid levels (level 0 included).
+    levels: usize,
+    /// Per frame, levels `1..levels` when it is a target.
+    frames: Vec<Option<Vec<Vec<f32>>>>,
+}
+
+impl PooledTargets {
+    /// Bytes of the pooled maps.
+    pub fn memory_bytes(&self) -> usize {
+        self.frames
+            .iter()
+            .flatten()
+            .flatten()
+            .map(|l| l.len() * std::mem::size_of::<f32>())
+            .sum()
+    }
+}
+
 /// The shared inputs of one on-the-fly lookup ([`CpuCorr::lookup_alt_levels_into`]).
 struct AltJob<'a> {
     fmaps: &'a FeatureMaps<'a>,
     edges: &'a [Edge],
     coords: &'a [f32],
-    /// Per frame, its `2^k`-pooled maps when it is some edge's target.
+    /// Per frame, its `2^k`-pooled maps (`k ≥ 1`) when it is some edge's target.
     pooled: &'a [Option<Vec<Vec<f32>>>],
     config: CorrConfig,
     levels: AltLevels,
@@ -565,7 +650,11 @@ fn alt_task(job: &AltJob<'_>, first: usize, chunk: &mut [f32]) {
         };
         let (x, y) = (job.coords[2 * global], job.coords[2 * global + 1]);
         let mut done = false;
-        for (k, fj) in pyr.iter().enumerate() {
+        let level0 = job.fmaps.frame(edge.j);
+        for (k, fj) in std::iter::once(level0)
+            .chain(pyr.iter().map(Vec::as_slice))
+            .enumerate()
+        {
             let win = &mut out_px[k * wl..(k + 1) * wl];
             if done {
                 win.fill(0.0);

@@ -54,7 +54,7 @@ pub mod gpu;
 pub mod memory;
 pub mod reference;
 
-pub use cpu::CpuCorr;
+pub use cpu::{CpuCorr, PooledTargets};
 pub use gpu::{GpuCorr, GpuCorrOptions, GpuPyramid, VolumeKernelKind, VolumeStorage};
 pub use memory::{CorrVariant, bytes_per_edge, choose_variant};
 

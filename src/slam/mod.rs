@@ -96,6 +96,7 @@ use crate::update::{
 };
 use glam::{DVec2, DVec3};
 use image::RgbImage;
+use rayon::prelude::*;
 use std::sync::Arc;
 use std::time::Instant;
 use target_cache::EdgeKey;
@@ -265,6 +266,9 @@ pub const DEFAULT_ROLLING_SHUTTER_SPAN: usize = 2;
 pub const REKEY_MIN_SHIFT_PX: f64 = 0.25;
 /// Default [`SystemTuning::reuse_tol_cells`], grid cells.
 pub const DEFAULT_REUSE_TOL_CELLS: f64 = 0.05;
+/// Largest correlation buffer kept from one tracking or BA call for the next, bytes: the
+/// frontend's (about 28 MB at 320 x 240 with 30 edges) is kept, the final backend's is not.
+pub const CORR_SCRATCH_KEEP_BYTES: usize = 64 << 20;
 /// Default lost frames in a row before the run stops.
 pub const DEFAULT_MAX_LOST_FRAMES: usize = 10;
 /// [`Slam::backend_name`] on the GPU (the name `summary.json` reports).
@@ -310,6 +314,34 @@ pub fn warp_depth(
     out
 }
 
+/// Reprojects the grid pixels of `kf` (grid width `gw`, intrinsics `grid_k`) into a camera at
+/// `target_cam_from_world`: `coords` `[H, W, 2]`, and `valid` where the point lands in front
+/// of it at a finite pixel (invalid pixels keep their own position).
+fn reproject_keyframe(
+    grid_k: &Intrinsics,
+    gw: usize,
+    kf: &Keyframe,
+    target_cam_from_world: &Se3,
+    coords: &mut [f32],
+    valid: &mut [bool],
+) {
+    let j_from_i = *target_cam_from_world * kf.cam_from_world.inverse();
+    for (k, (c, v)) in coords.chunks_exact_mut(2).zip(valid.iter_mut()).enumerate() {
+        let (x, y) = ((k % gw) as f64, (k / gw) as f64);
+        let p = grid_k.iproj(DVec2::new(x, y), kf.disp[k]);
+        let q = j_from_i.act_homogeneous(p);
+        let ok = q.z > ba::problem::DROID_MIN_DEPTH_RATIO;
+        let uv = if ok {
+            grid_k.proj(q.truncate(), None)
+        } else {
+            DVec2::new(x, y)
+        };
+        c[0] = uv.x as f32;
+        c[1] = uv.y as f32;
+        *v = ok && uv.is_finite();
+    }
+}
+
 /// Inverse depth given to pixels without any depth information (1/m).
 const DEFAULT_DISP: f64 = 0.5;
 
@@ -352,6 +384,18 @@ pub struct StageSecs {
     pub prior: f64,
     /// Re-tracking non-keyframes against the refined map ([`SystemTuning::refill`]).
     pub refill: f64,
+}
+
+/// What the correlation lookups of one tracking or BA call share over its rounds.
+struct RoundLookup<'a, 'g> {
+    /// The GPU's on-the-fly lookup, when BA runs there.
+    gpu: Option<&'a crate::corr::GpuCorr<'g>>,
+    /// The call's feature maps.
+    fmaps: &'a FeatureMaps<'a>,
+    /// The call's edges.
+    edges: &'a [CorrEdge],
+    /// The CPU's pooled target maps ([`crate::corr::CpuCorr::pool_targets`]).
+    pooled: Option<crate::corr::PooledTargets>,
 }
 
 /// One processed frame.
@@ -495,6 +539,9 @@ pub struct Slam {
     target_reuse: target_cache::ReuseCount,
     /// Pixels tracking and the refill reused and evaluated.
     track_reuse: target_cache::ReuseCount,
+    /// The last call's correlation buffer, kept for the next one when at most
+    /// [`CORR_SCRATCH_KEEP_BYTES`] ([`Slam::take_corr_buffer`]).
+    corr_scratch: Vec<f32>,
 }
 
 fn secs_since(t: Instant) -> f64 {
@@ -596,6 +643,7 @@ impl Slam {
             prior: None,
             gpu: None,
             target_cache: target_cache::TargetCache::new(tuning.reuse_tol_cells as f32),
+            corr_scratch: Vec::new(),
             target_reuse: target_cache::ReuseCount::default(),
             track_reuse: target_cache::ReuseCount::default(),
         })
@@ -714,51 +762,95 @@ impl Slam {
         self.operator.pixelwise() && self.tuning.reuse_tol_cells > 0.0
     }
 
+    /// A correlation buffer of `len` values for one tracking or BA call, reusing the last
+    /// call's allocation (give it back with [`Self::keep_corr_buffer`]): no fresh pages and
+    /// no zero fill per call. Its values are whatever the last call left, which is sound
+    /// because every value the operator reads is written by the lookup first: the lookup
+    /// writes every level of every pixel it does not skip, and the operator reads only the
+    /// pixels it evaluates, which are never skipped.
+    fn take_corr_buffer(&mut self, len: usize) -> Vec<f32> {
+        let mut v = std::mem::take(&mut self.corr_scratch);
+        if v.capacity() < len {
+            return vec![0.0; len];
+        }
+        v.truncate(len);
+        v.resize(len, 0.0);
+        v
+    }
+
+    /// Keeps `buffer` for the next call when it is at most [`CORR_SCRATCH_KEEP_BYTES`].
+    fn keep_corr_buffer(&mut self, buffer: Vec<f32>) {
+        if buffer.capacity() * std::mem::size_of::<f32>() <= CORR_SCRATCH_KEEP_BYTES {
+            self.corr_scratch = buffer;
+        }
+    }
+
+    /// The lookup inputs that stay the same over the rounds of one call: on the CPU the
+    /// target maps are pooled here, once.
+    fn round_lookup<'a, 'g>(
+        &self,
+        gpu: Option<&'a crate::corr::GpuCorr<'g>>,
+        fmaps: &'a FeatureMaps<'a>,
+        edges: &'a [CorrEdge],
+    ) -> RoundLookup<'a, 'g> {
+        RoundLookup {
+            gpu,
+            fmaps,
+            edges,
+            pooled: gpu
+                .is_none()
+                .then(|| self.corr.pool_targets(fmaps, edges)),
+        }
+    }
+
     /// One round's correlation lookup at `coords` into `corr`. With a `cache`, the pixels
     /// whose outputs it can reuse skip the lookup (the CPU leaves them untouched, the GPU
     /// reads 0 at their far coordinates) and the returned plan says which pixels the operator
-    /// must evaluate; without one every pixel is looked up.
-    #[allow(clippy::too_many_arguments)]
+    /// must evaluate; without one every pixel is looked up. `lookup.pooled` (CPU only) are
+    /// the target maps pooled once for all rounds of a call.
     fn lookup_round(
         &self,
         cache: Option<&target_cache::TargetCache>,
         keys: &[EdgeKey],
-        gpu: Option<&crate::corr::GpuCorr<'_>>,
-        fmaps: &FeatureMaps<'_>,
-        edges: &[CorrEdge],
+        lookup: &RoundLookup<'_, '_>,
         coords: &[f32],
         valid: &[bool],
         corr: &mut [f32],
     ) -> Result<Option<target_cache::Plan>, SlamError> {
         let plan = cache.map(|c| c.plan(keys, coords, valid));
-        let (lookup, skip) = match &plan {
+        let (at, skip) = match &plan {
             Some(p) => (&p.lookup_coords[..], Some(&p.reuse[..])),
             None => (coords, None),
         };
-        self.corr_alt_into(gpu, fmaps, edges, lookup, skip, corr)?;
+        self.corr_alt_into(lookup, at, skip, corr)?;
         Ok(plan)
     }
 
-    /// The backend's on-the-fly correlation lookup into `out` `[E, H, W, C]`: `gpu`'s when
-    /// given, else the CPU's (the same semantics: [`crate::corr::CorrBackend::lookup_alt`]).
-    /// The CPU computes only the levels the operator reads
-    /// ([`crate::update::UpdateOperator::alt_levels`]); the GPU computes all of them, which
-    /// gives the operator the same values. The CPU leaves the pixels `skip` names untouched
-    /// (the GPU computes them; callers give them far coordinates, which read 0 cheaply).
+    /// The backend's on-the-fly correlation lookup into `out` `[E, H, W, C]`: the GPU's when
+    /// `lookup` has one, else the CPU's (the same semantics:
+    /// [`crate::corr::CorrBackend::lookup_alt`]). The CPU computes only the levels the
+    /// operator reads ([`crate::update::UpdateOperator::alt_levels`]); the GPU computes all of
+    /// them, which gives the operator the same values. The CPU leaves the pixels `skip` names
+    /// untouched (the GPU computes them; callers give them far coordinates, which read 0
+    /// cheaply).
     fn corr_alt_into(
         &self,
-        gpu: Option<&crate::corr::GpuCorr<'_>>,
-        fmaps: &FeatureMaps<'_>,
-        edges: &[CorrEdge],
+        lookup: &RoundLookup<'_, '_>,
         coords: &[f32],
         skip: Option<&[bool]>,
         out: &mut [f32],
     ) -> Result<(), SlamError> {
-        let Some(gpu) = gpu else {
+        let (fmaps, edges) = (lookup.fmaps, lookup.edges);
+        let Some(gpu) = lookup.gpu else {
             let levels = self.operator.alt_levels();
-            return Ok(self
-                .corr
-                .lookup_alt_skipping_into(fmaps, edges, coords, levels, skip, out)?);
+            return Ok(match &lookup.pooled {
+                Some(pooled) => self.corr.lookup_alt_pooled_into(
+                    fmaps, edges, pooled, coords, levels, skip, out,
+                )?,
+                None => self
+                    .corr
+                    .lookup_alt_skipping_into(fmaps, edges, coords, levels, skip, out)?,
+            });
         };
         use crate::corr::CorrBackend as _;
         let values = gpu.lookup_alt(fmaps, edges, coords)?;
@@ -785,11 +877,12 @@ impl Slam {
 
     /// Bytes the keyframes hold (images, features, depths), plus the frames waiting for the
     /// refill (at most [`SystemTuning::refill_max_pending`]) and the operator outputs kept for
-    /// reuse (the last BA's edges). Only the newest `video.buffer` keyframes keep images and
-    /// features, so this grows by a few KiB per keyframe beyond the buffer (pose, depths and
+    /// reuse (the last BA's edges) and the correlation buffer kept between calls. Only the
+    /// newest `video.buffer` keyframes keep images and features, so this grows by a few KiB per keyframe beyond the buffer (pose, depths and
     /// a thumbnail for the point cloud).
     pub fn memory_bytes(&self) -> usize {
         self.target_cache.memory_bytes()
+            + self.corr_scratch.capacity() * std::mem::size_of::<f32>()
             + self
                 .keyframes
                 .iter()
@@ -945,33 +1038,41 @@ impl Slam {
         Ok(disp)
     }
 
-    /// Inverse depth per grid cell: the median of the cell's valid depths (0 = none).
+    /// Inverse depth per grid cell: the median of the cell's valid depths (0 = none). Rows of
+    /// cells in parallel.
     fn grid_disp(&self, depth: &crate::io::DepthMap) -> Vec<f64> {
         let s = self.stride;
-        let mut out = vec![0.0; self.gw * self.gh];
-        let mut vals = Vec::with_capacity(s * s);
-        for gy in 0..self.gh {
-            for gx in 0..self.gw {
-                vals.clear();
-                for y in gy * s..(gy * s + s).min(depth.height as usize) {
-                    for x in gx * s..(gx * s + s).min(depth.width as usize) {
-                        let d = depth.data[y * depth.width as usize + x];
-                        if d.is_finite() && d > 0.0 {
-                            vals.push(d);
+        let gw = self.gw;
+        let mut out = vec![0.0; gw * self.gh];
+        out.par_chunks_mut(gw.max(1))
+            .enumerate()
+            .for_each(|(gy, row)| {
+                let mut vals = Vec::with_capacity(s * s);
+                for (gx, o) in row.iter_mut().enumerate() {
+                    vals.clear();
+                    for y in gy * s..(gy * s + s).min(depth.height as usize) {
+                        for x in gx * s..(gx * s + s).min(depth.width as usize) {
+                            let d = depth.data[y * depth.width as usize + x];
+                            if d.is_finite() && d > 0.0 {
+                                vals.push(d);
+                            }
+                        }
+                    }
+                    // Cells that straddle a depth edge or have holes are left to the BA.
+                    if vals.len() * 2 > s * s {
+                        let (lo, hi) = vals
+                            .iter()
+                            .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| {
+                                (lo.min(v), hi.max(v))
+                            });
+                        let mid = vals.len() / 2;
+                        let med = f64::from(*vals.select_nth_unstable_by(mid, f32::total_cmp).1);
+                        if f64::from(hi) - f64::from(lo) < 0.1 * med {
+                            *o = 1.0 / med;
                         }
                     }
                 }
-                // Cells that straddle a depth edge or have holes are left to the BA.
-                if vals.len() * 2 > s * s {
-                    vals.sort_by(f32::total_cmp);
-                    let med = vals[vals.len() / 2] as f64;
-                    let (lo, hi) = (vals[0] as f64, vals[vals.len() - 1] as f64);
-                    if hi - lo < 0.1 * med {
-                        out[gy * self.gw + gx] = 1.0 / med;
-                    }
-                }
-            }
-        }
+            });
         out
     }
 
@@ -1273,26 +1374,14 @@ impl Slam {
         coords: &mut [f32],
         valid: &mut [bool],
     ) {
-        let kf = &self.keyframes[i];
-        let j_from_i = *target_cam_from_world * kf.cam_from_world.inverse();
-        for y in 0..self.gh {
-            for x in 0..self.gw {
-                let k = y * self.gw + x;
-                let p = self
-                    .grid_k
-                    .iproj(DVec2::new(x as f64, y as f64), kf.disp[k]);
-                let q = j_from_i.act_homogeneous(p);
-                let ok = q.z > ba::problem::DROID_MIN_DEPTH_RATIO;
-                let uv = if ok {
-                    self.grid_k.proj(q.truncate(), None)
-                } else {
-                    DVec2::new(x as f64, y as f64)
-                };
-                coords[2 * k] = uv.x as f32;
-                coords[2 * k + 1] = uv.y as f32;
-                valid[k] = ok && uv.is_finite();
-            }
-        }
+        reproject_keyframe(
+            &self.grid_k,
+            self.gw,
+            &self.keyframes[i],
+            target_cam_from_world,
+            coords,
+            valid,
+        );
     }
 
     /// Motion-only tracking of `data` against keyframe `r`; returns the pose, the mean
@@ -1322,7 +1411,7 @@ impl Slam {
         let mut coords = vec![0.0f32; n_edges * hw * 2];
         let mut valid = vec![false; n_edges * hw];
         let c = self.corr_config.channels();
-        let mut corr = vec![0.0f32; n_edges * hw * c];
+        let mut corr = self.take_corr_buffer(n_edges * hw * c);
         let mut ok = true;
         let mut tracked = 0.0;
         let ba_config = BaConfig {
@@ -1343,6 +1432,7 @@ impl Slam {
                 right: e == 1,
             })
             .collect();
+        let lookup = self.round_lookup(gpu_corr.as_ref(), &fmaps, &corr_edges);
         for _ in 0..self.tuning.track_iters {
             let (c0, c1) = coords.split_at_mut(hw * 2);
             let (v0, v1) = valid.split_at_mut(hw);
@@ -1353,9 +1443,7 @@ impl Slam {
             let plan = self.lookup_round(
                 reuse_outputs.then_some(&cache),
                 &keys,
-                gpu_corr.as_ref(),
-                &fmaps,
-                &corr_edges,
+                &lookup,
                 &coords,
                 &valid,
                 &mut corr,
@@ -1458,6 +1546,7 @@ impl Slam {
             }
         }
         let flow = if n > 0 { sum / n as f64 } else { 0.0 };
+        self.keep_corr_buffer(corr);
         Ok((pose, flow, tracked, ok))
     }
 
@@ -1601,7 +1690,7 @@ impl Slam {
         let c = self.corr_config.channels();
         let mut coords = vec![0.0f32; ne * hw * 2];
         let mut valid = vec![false; ne * hw];
-        let mut corr = vec![0.0f32; ne * hw * c];
+        let mut corr = self.take_corr_buffer(ne * hw * c);
         let sensor = if self.has_depth_term() {
             Some(SensorDepth {
                 disps: (start..end)
@@ -1630,27 +1719,25 @@ impl Slam {
             })
             .collect();
         let reuse_outputs = self.reuses_outputs();
+        let lookup = self.round_lookup(gpu_corr.as_ref(), &fmaps, &corr_edges);
         for _ in 0..rounds {
-            for (e, edge) in edges.iter().enumerate() {
-                let target_pose = match edge.target_camera {
-                    Camera::Left => self.keyframes[start + edge.target].cam_from_world,
-                    Camera::Right => {
-                        self.rig.unwrap_or(Se3::IDENTITY)
-                            * self.keyframes[start + edge.target].cam_from_world
-                    }
-                };
-                let (cs, vs) = (
-                    &mut coords[e * hw * 2..(e + 1) * hw * 2],
-                    &mut valid[e * hw..(e + 1) * hw],
-                );
-                self.reproject(start + edge.source, &target_pose, cs, vs);
-            }
+            let (keyframes, grid_k, gw, rig) = (&self.keyframes, &self.grid_k, self.gw, self.rig);
+            coords
+                .par_chunks_mut(hw * 2)
+                .zip(valid.par_chunks_mut(hw))
+                .zip(edges.par_iter())
+                .for_each(|((cs, vs), edge)| {
+                    let target = keyframes[start + edge.target].cam_from_world;
+                    let target_pose = match edge.target_camera {
+                        Camera::Left => target,
+                        Camera::Right => rig.unwrap_or(Se3::IDENTITY) * target,
+                    };
+                    reproject_keyframe(grid_k, gw, &keyframes[start + edge.source], &target_pose, cs, vs);
+                });
             let plan = self.lookup_round(
                 reuse_outputs.then_some(&self.target_cache),
                 &keys,
-                gpu_corr.as_ref(),
-                &fmaps,
-                &corr_edges,
+                &lookup,
                 &coords,
                 &valid,
                 &mut corr,
@@ -1760,6 +1847,7 @@ impl Slam {
         if reuse_outputs {
             self.target_cache.retain(&keys);
         }
+        self.keep_corr_buffer(corr);
         Ok(())
     }
 
