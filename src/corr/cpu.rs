@@ -576,9 +576,7 @@ pub fn pool_fmap(fmap: &[f32], h: usize, w: usize, d: usize, levels: usize) -> V
                 let at = |yy: usize, xx: usize| &prev[(yy * wp + xx) * d..(yy * wp + xx + 1) * d];
                 let (a, b) = (at(2 * y, 2 * x), at(2 * y, 2 * x + 1));
                 let (c, e) = (at(2 * y + 1, 2 * x), at(2 * y + 1, 2 * x + 1));
-                next.extend(
-                    (0..d).map(|ch| 0.25 * ((a[ch] + b[ch]) + (c[ch] + e[ch]))),
-                );
+                next.extend((0..d).map(|ch| 0.25 * ((a[ch] + b[ch]) + (c[ch] + e[ch]))));
             }
         }
         debug_assert!(hp >= 2 * h2 && wp >= 2 * w2);

@@ -797,9 +797,7 @@ impl Slam {
             gpu,
             fmaps,
             edges,
-            pooled: gpu
-                .is_none()
-                .then(|| self.corr.pool_targets(fmaps, edges)),
+            pooled: gpu.is_none().then(|| self.corr.pool_targets(fmaps, edges)),
         }
     }
 
@@ -843,14 +841,15 @@ impl Slam {
         let (fmaps, edges) = (lookup.fmaps, lookup.edges);
         let Some(gpu) = lookup.gpu else {
             let levels = self.operator.alt_levels();
-            return Ok(match &lookup.pooled {
-                Some(pooled) => self.corr.lookup_alt_pooled_into(
-                    fmaps, edges, pooled, coords, levels, skip, out,
-                )?,
+            match &lookup.pooled {
+                Some(pooled) => self
+                    .corr
+                    .lookup_alt_pooled_into(fmaps, edges, pooled, coords, levels, skip, out)?,
                 None => self
                     .corr
                     .lookup_alt_skipping_into(fmaps, edges, coords, levels, skip, out)?,
-            });
+            }
+            return Ok(());
         };
         use crate::corr::CorrBackend as _;
         let values = gpu.lookup_alt(fmaps, edges, coords)?;
@@ -1732,7 +1731,14 @@ impl Slam {
                         Camera::Left => target,
                         Camera::Right => rig.unwrap_or(Se3::IDENTITY) * target,
                     };
-                    reproject_keyframe(grid_k, gw, &keyframes[start + edge.source], &target_pose, cs, vs);
+                    reproject_keyframe(
+                        grid_k,
+                        gw,
+                        &keyframes[start + edge.source],
+                        &target_pose,
+                        cs,
+                        vs,
+                    );
                 });
             let plan = self.lookup_round(
                 reuse_outputs.then_some(&self.target_cache),
