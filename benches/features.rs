@@ -4,6 +4,11 @@
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use densa::features::{FeatureConfig, FeatureExtractor};
+use densa::geometry::Intrinsics;
+use densa::io::RowTiming;
+use densa::io::preprocess::{remap_bilinear, remap_depth_nearest};
+use densa::slam::rolling_shutter::rectify_map;
+use glam::DVec3;
 use densa::sim::{SimConfig, SimScene};
 use std::hint::black_box;
 
@@ -33,6 +38,28 @@ fn bench_features(c: &mut Criterion) {
             b.iter(|| black_box(extractor.extract_rgb(black_box(&frame.rgb))))
         });
     }
+    group.finish();
+
+    // The rectification of one frame at TUM's readout (30 ms over 240 rows) and a fast turn.
+    let (w, h) = frame.rgb.dimensions();
+    let k = Intrinsics::new(260.0, 260.0, 159.5, 119.5);
+    let timing = RowTiming {
+        secs_per_row: 0.03 / f64::from(h),
+        mid_row: 0.5 * f64::from(h - 1),
+    };
+    let omega = DVec3::new(0.8, -1.1, 0.4);
+    let map = rectify_map(&k, w, h, &timing, omega);
+    let mut group = c.benchmark_group(format!("rectify_{w}x{h}"));
+    group.sample_size(30);
+    group.bench_function("map", |b| {
+        b.iter(|| black_box(rectify_map(&k, w, h, &timing, black_box(omega))))
+    });
+    group.bench_function("remap_rgb", |b| {
+        b.iter(|| black_box(remap_bilinear(black_box(&frame.rgb), &map)))
+    });
+    group.bench_function("remap_depth", |b| {
+        b.iter(|| black_box(remap_depth_nearest(black_box(&frame.depth), &map)))
+    });
     group.finish();
 }
 

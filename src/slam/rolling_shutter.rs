@@ -37,7 +37,9 @@ use rayon::prelude::*;
 pub const FIXED_POINT_ITERS: usize = 4;
 
 /// The inverse map of the global-shutter image at the frame's timestamp: for each output
-/// pixel, the rolling-shutter pixel that saw the same ray, clamped to the image.
+/// pixel, the rolling-shutter pixel that saw the same ray, clamped to the image. Rows run in
+/// parallel, and [`MAP_LANES`] pixels of a row side by side (vectorised); every pixel takes
+/// the same operations in the same order as the plain per-pixel loop (tested bit for bit).
 pub fn rectify_map(
     k: &Intrinsics,
     width: u32,
@@ -45,41 +47,80 @@ pub fn rectify_map(
     timing: &RowTiming,
     omega_cam: DVec3,
 ) -> RemapTable {
-    let (w, h) = (width as usize, height as usize);
-    let max_u = (width.max(1) - 1) as f32;
-    let max_v = (height.max(1) - 1) as f32;
+    let w = width as usize;
+    let h = height as usize;
+    let max = [(width.max(1) - 1) as f32, (height.max(1) - 1) as f32];
     let mut src_px = vec![[0.0f32; 2]; w * h];
     src_px
         .par_chunks_mut(w.max(1))
         .enumerate()
-        .for_each(|(y, row)| {
-            for (x, out) in row.iter_mut().enumerate() {
-                let ray = DVec3::new((x as f64 - k.cx) / k.fx, (y as f64 - k.cy) / k.fy, 1.0);
-                // Exp(ω δ) r = r + δ ω×r + ½ δ² ω×(ω×r) + O(|ω δ|³): the cubic term is below
-                // 1e-6 rad for |ω δ| < 0.02 (1.5 rad/s over half of a 30 ms readout).
-                let a = omega_cam.cross(ray);
-                let b = 0.5 * omega_cam.cross(a);
-                let mut p = [x as f64, y as f64];
-                for _ in 0..FIXED_POINT_ITERS {
-                    let d = timing.offset_secs(p[1]);
-                    let c = ray + d * (a + d * b);
-                    if c.z <= 0.0 {
-                        break;
-                    }
-                    p = [k.fx * c.x / c.z + k.cx, k.fy * c.y / c.z + k.cy];
-                }
-                *out = [
-                    (p[0] as f32).clamp(0.0, max_u),
-                    (p[1] as f32).clamp(0.0, max_v),
-                ];
-            }
-        });
+        .for_each(|(y, row)| map_row(k, timing, omega_cam, y as f64, max, row));
     RemapTable {
         width,
         height,
         src_width: width,
         src_height: height,
         src_px,
+    }
+}
+
+/// Pixels of a row [`rectify_map`] solves side by side.
+pub const MAP_LANES: usize = 8;
+
+/// One row `y` of [`rectify_map`] into `row`, [`MAP_LANES`] pixels at a time (a partial last
+/// group computes spare lanes that are not written). Per pixel, with `r` its ray:
+/// `a = ω × r`, `b = ½ ω × a`, and from `p = (x, y)` each round sets
+/// `c = r + δ(p_v) (a + δ(p_v) b)` and `p = (f_x c_x / c_z + c_x0, f_y c_y / c_z + c_y0)`,
+/// stopping (keeping `p`) once `c_z ≤ 0`; the result is clamped to `[0, max]`. The
+/// expressions are glam's `cross` and vector operations written out per component, in the
+/// same order, so the bits are those of the per-pixel loop.
+#[multiversion::multiversion(targets("x86_64+avx2+fma"))]
+fn map_row(
+    k: &Intrinsics,
+    timing: &RowTiming,
+    omega: DVec3,
+    y: f64,
+    max: [f32; 2],
+    row: &mut [[f32; 2]],
+) {
+    const L: usize = MAP_LANES;
+    let ry = (y - k.cy) / k.fy;
+    for (group, out) in row.chunks_mut(L).enumerate() {
+        let mut rx = [0.0f64; L];
+        let (mut a, mut b) = ([[0.0f64; L]; 3], [[0.0f64; L]; 3]);
+        let (mut px, mut py) = ([0.0f64; L], [y; L]);
+        for l in 0..L {
+            let x = (group * L + l) as f64;
+            rx[l] = (x - k.cx) / k.fx;
+            px[l] = x;
+            // a = ω × r with r = (rx, ry, 1).
+            a[0][l] = omega.y * 1.0 - ry * omega.z;
+            a[1][l] = omega.z * rx[l] - 1.0 * omega.x;
+            a[2][l] = omega.x * ry - rx[l] * omega.y;
+            // b = ½ (ω × a).
+            b[0][l] = 0.5 * (omega.y * a[2][l] - a[1][l] * omega.z);
+            b[1][l] = 0.5 * (omega.z * a[0][l] - a[2][l] * omega.x);
+            b[2][l] = 0.5 * (omega.x * a[1][l] - a[0][l] * omega.y);
+        }
+        let mut live = [true; L];
+        for _ in 0..FIXED_POINT_ITERS {
+            for l in 0..L {
+                let d = timing.offset_secs(py[l]);
+                let cx = rx[l] + d * (a[0][l] + d * b[0][l]);
+                let cy = ry + d * (a[1][l] + d * b[1][l]);
+                let cz = 1.0 + d * (a[2][l] + d * b[2][l]);
+                live[l] = live[l] && !(cz <= 0.0);
+                let (u, v) = (k.fx * cx / cz + k.cx, k.fy * cy / cz + k.cy);
+                px[l] = if live[l] { u } else { px[l] };
+                py[l] = if live[l] { v } else { py[l] };
+            }
+        }
+        for (l, o) in out.iter_mut().enumerate() {
+            *o = [
+                (px[l] as f32).clamp(0.0, max[0]),
+                (py[l] as f32).clamp(0.0, max[1]),
+            ];
+        }
     }
 }
 
@@ -115,6 +156,74 @@ mod tests {
         RowTiming {
             secs_per_row: 0.03 / 120.0,
             mid_row: 59.5,
+        }
+    }
+
+    /// The per-pixel definition [`rectify_map`] must reproduce bit for bit; also counts the
+    /// pixels whose iteration stopped early (a ray behind the camera).
+    fn rectify_map_per_pixel(
+        k: &Intrinsics,
+        width: u32,
+        height: u32,
+        timing: &RowTiming,
+        omega_cam: DVec3,
+    ) -> (Vec<[f32; 2]>, usize) {
+        let max_u = (width.max(1) - 1) as f32;
+        let max_v = (height.max(1) - 1) as f32;
+        let mut out = Vec::new();
+        let mut stopped = 0;
+        for y in 0..height {
+            for x in 0..width {
+                let ray = DVec3::new((x as f64 - k.cx) / k.fx, (y as f64 - k.cy) / k.fy, 1.0);
+                let a = omega_cam.cross(ray);
+                let b = 0.5 * omega_cam.cross(a);
+                let mut p = [x as f64, y as f64];
+                for _ in 0..FIXED_POINT_ITERS {
+                    let d = timing.offset_secs(p[1]);
+                    let c = ray + d * (a + d * b);
+                    if c.z <= 0.0 {
+                        stopped += 1;
+                        break;
+                    }
+                    p = [k.fx * c.x / c.z + k.cx, k.fy * c.y / c.z + k.cy];
+                }
+                out.push([
+                    (p[0] as f32).clamp(0.0, max_u),
+                    (p[1] as f32).clamp(0.0, max_v),
+                ]);
+            }
+        }
+        (out, stopped)
+    }
+
+    #[test]
+    fn the_map_is_bit_identical_to_the_per_pixel_loop() {
+        // A width that is not a multiple of the lanes, a slow and a fast turn, and a turn so
+        // fast (with a long readout) that some rays pass behind the camera and stop early.
+        let slow = RowTiming {
+            secs_per_row: 0.03 / 120.0,
+            mid_row: 59.5,
+        };
+        let long = RowTiming {
+            secs_per_row: 2.0 / 120.0,
+            mid_row: 59.5,
+        };
+        for (timing, omega, stops) in [
+            (slow, DVec3::new(0.3, -0.2, 0.1), false),
+            (slow, DVec3::new(1.5, 1.2, -0.9), false),
+            (long, DVec3::new(40.0, -25.0, 10.0), true),
+        ] {
+            let m = rectify_map(&K, 157, 120, &timing, omega);
+            let (want, stopped) = rectify_map_per_pixel(&K, 157, 120, &timing, omega);
+            assert_eq!(stopped > 0, stops, "pixels stopped early: {stopped}");
+            assert_eq!(m.src_px.len(), want.len());
+            for (i, (got, want)) in m.src_px.iter().zip(&want).enumerate() {
+                assert_eq!(
+                    [got[0].to_bits(), got[1].to_bits()],
+                    [want[0].to_bits(), want[1].to_bits()],
+                    "pixel {i}: {got:?} vs {want:?} (omega {omega})"
+                );
+            }
         }
     }
 
