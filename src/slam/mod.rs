@@ -762,19 +762,23 @@ impl Slam {
         self.operator.pixelwise() && self.tuning.reuse_tol_cells > 0.0
     }
 
-    /// A correlation buffer of `len` values for one tracking or BA call, reusing the last
-    /// call's allocation (give it back with [`Self::keep_corr_buffer`]): no fresh pages and
-    /// no zero fill per call. Its values are whatever the last call left, which is sound
-    /// because every value the operator reads is written by the lookup first: the lookup
-    /// writes every level of every pixel it does not skip, and the operator reads only the
-    /// pixels it evaluates, which are never skipped.
+    /// A correlation buffer of at least `len` values for one tracking or BA call (use
+    /// `[..len]`), reusing the last call's allocation (give it back with
+    /// [`Self::keep_corr_buffer`]): no fresh pages and no zero fill per call, and it only
+    /// grows, so tracking's small calls between the frontend's large ones cost nothing. Its
+    /// values are whatever the last call left, which is sound because every value the
+    /// operator reads is written by the lookup first: the lookup writes every level of every
+    /// pixel it does not skip, and the operator reads only the pixels it evaluates, which
+    /// are never skipped.
     fn take_corr_buffer(&mut self, len: usize) -> Vec<f32> {
         let mut v = std::mem::take(&mut self.corr_scratch);
-        if v.capacity() < len {
-            return vec![0.0; len];
+        if v.len() < len {
+            if v.capacity() < len {
+                // Growing would copy the old values: start afresh.
+                return vec![0.0; len];
+            }
+            v.resize(len, 0.0);
         }
-        v.truncate(len);
-        v.resize(len, 0.0);
         v
     }
 
@@ -1410,7 +1414,8 @@ impl Slam {
         let mut coords = vec![0.0f32; n_edges * hw * 2];
         let mut valid = vec![false; n_edges * hw];
         let c = self.corr_config.channels();
-        let mut corr = self.take_corr_buffer(n_edges * hw * c);
+        let mut corr_buffer = self.take_corr_buffer(n_edges * hw * c);
+        let corr = &mut corr_buffer[..n_edges * hw * c];
         let mut ok = true;
         let mut tracked = 0.0;
         let ba_config = BaConfig {
@@ -1445,7 +1450,7 @@ impl Slam {
                 &lookup,
                 &coords,
                 &valid,
-                &mut corr,
+                corr,
             )?;
             let evaluated = plan.as_ref().map_or(&valid[..], |p| &p.evaluate[..]);
             let kf_luma = &self.keyframes[r].data.luma;
@@ -1468,7 +1473,7 @@ impl Slam {
                     context: kf_data.context.as_ref(),
                 })
                 .collect();
-            let input = self.update_input(n_edges, &corr, &coords, evaluated, &images, &frames);
+            let input = self.update_input(n_edges, corr, &coords, evaluated, &images, &frames);
             let mut out = self.operator.update(&input)?;
             if let Some(plan) = &plan {
                 self.track_reuse += cache.complete(&keys, &coords, &valid, plan, &mut out);
@@ -1545,7 +1550,7 @@ impl Slam {
             }
         }
         let flow = if n > 0 { sum / n as f64 } else { 0.0 };
-        self.keep_corr_buffer(corr);
+        self.keep_corr_buffer(corr_buffer);
         Ok((pose, flow, tracked, ok))
     }
 
@@ -1689,7 +1694,8 @@ impl Slam {
         let c = self.corr_config.channels();
         let mut coords = vec![0.0f32; ne * hw * 2];
         let mut valid = vec![false; ne * hw];
-        let mut corr = self.take_corr_buffer(ne * hw * c);
+        let mut corr_buffer = self.take_corr_buffer(ne * hw * c);
+        let corr = &mut corr_buffer[..ne * hw * c];
         let sensor = if self.has_depth_term() {
             Some(SensorDepth {
                 disps: (start..end)
@@ -1746,7 +1752,7 @@ impl Slam {
                 &lookup,
                 &coords,
                 &valid,
-                &mut corr,
+                corr,
             )?;
             let evaluated = plan.as_ref().map_or(&valid[..], |p| &p.evaluate[..]);
             let images: Vec<EdgeImages> = edges
@@ -1774,7 +1780,7 @@ impl Slam {
                     }
                 })
                 .collect();
-            let input = self.update_input(ne, &corr, &coords, evaluated, &images, &frames);
+            let input = self.update_input(ne, corr, &coords, evaluated, &images, &frames);
             let mut out = self.operator.update(&input)?;
             if let Some(plan) = &plan {
                 self.target_reuse += self
@@ -1853,7 +1859,7 @@ impl Slam {
         if reuse_outputs {
             self.target_cache.retain(&keys);
         }
-        self.keep_corr_buffer(corr);
+        self.keep_corr_buffer(corr_buffer);
         Ok(())
     }
 
