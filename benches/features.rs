@@ -7,9 +7,9 @@ use densa::features::{FeatureConfig, FeatureExtractor};
 use densa::geometry::Intrinsics;
 use densa::io::RowTiming;
 use densa::io::preprocess::{remap_bilinear, remap_depth_nearest};
+use densa::sim::{SimConfig, SimScene};
 use densa::slam::rolling_shutter::rectify_map;
 use glam::DVec3;
-use densa::sim::{SimConfig, SimScene};
 use std::hint::black_box;
 
 /// Frame rendered once and reused (mid-sequence, typical content).

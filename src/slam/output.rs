@@ -194,7 +194,7 @@ pub fn resolve_run_backend(
 pub fn run_dataset(
     dataset: &dyn Dataset,
     options: &RunOptions,
-    mut progress: impl FnMut(usize),
+    mut progress: impl FnMut(usize) + Send,
 ) -> Result<(RunSummary, SlamResult), RunError> {
     let started = Instant::now();
     let rig = dataset.stereo().map(|s| s.right_from_left);
@@ -226,26 +226,32 @@ pub fn run_dataset(
     let backend = slam.backend_name().to_string();
     let adapter = slam.gpu().map(|ctx| ctx.info.name.clone());
     let mut stop_reason = None;
-    let input_s = crate::io::for_each_prefetched(dataset, |i, frame| {
-        let frame = match frame {
-            Ok(f) => f,
-            Err(e) => {
+    // The whole run on a rayon worker: the parallel loops it starts then go to the other
+    // workers directly, instead of each waking the pool from outside and sleeping until it
+    // is done (tens of thousands of such hand-offs per run).
+    let (input_s, result) = rayon::scope(|_| {
+        let input_s = crate::io::for_each_prefetched(dataset, |i, frame| {
+            let frame = match frame {
+                Ok(f) => f,
+                Err(e) => {
+                    stop_reason = Some(format!("frame {i}: {e}"));
+                    return false;
+                }
+            };
+            if let Err(e) = slam.track(&frame) {
                 stop_reason = Some(format!("frame {i}: {e}"));
                 return false;
             }
-        };
-        if let Err(e) = slam.track(&frame) {
-            stop_reason = Some(format!("frame {i}: {e}"));
-            return false;
-        }
-        if let Some(reason) = slam.stopped() {
-            stop_reason = Some(reason.to_string());
-            return false;
-        }
-        progress(i);
-        true
+            if let Some(reason) = slam.stopped() {
+                stop_reason = Some(reason.to_string());
+                return false;
+            }
+            progress(i);
+            true
+        });
+        (input_s, slam.finish())
     });
-    let result = slam.finish()?;
+    let result = result?;
     let wall_s = started.elapsed().as_secs_f64();
     let alignment = if options.mode == SlamMode::Mono {
         Alignment::Sim3

@@ -109,7 +109,8 @@ fn map_row(
                 let cx = rx[l] + d * (a[0][l] + d * b[0][l]);
                 let cy = ry + d * (a[1][l] + d * b[1][l]);
                 let cz = 1.0 + d * (a[2][l] + d * b[2][l]);
-                live[l] = live[l] && !(cz <= 0.0);
+                // `!(cz <= 0)`: a NaN goes on, as in the per-pixel loop.
+                live[l] = live[l] && (cz > 0.0 || cz.is_nan());
                 let (u, v) = (k.fx * cx / cz + k.cx, k.fy * cy / cz + k.cy);
                 px[l] = if live[l] { u } else { px[l] };
                 py[l] = if live[l] { v } else { py[l] };
