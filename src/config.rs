@@ -817,6 +817,7 @@ fn key_reference() -> Result<toml::Table, ConfigError> {
     let mut r = SlamConfig::default();
     r.input.crop = Some(TUM_CROP);
     r.input.max_frames = Some(1);
+    r.system.frontend_iters = Some(crate::slam::DEFAULT_FRONTEND_ITERS);
     to_table(&r)
 }
 

@@ -360,7 +360,7 @@ pub fn for_each_prefetched(
         });
         loop {
             let t = std::time::Instant::now();
-            let Ok((i, frame)) = rx.recv() else {
+            let Some((i, frame)) = receive_helping(&rx) else {
                 break;
             };
             wait_s += t.elapsed().as_secs_f64();
@@ -372,6 +372,34 @@ pub fn for_each_prefetched(
         drop(rx);
     });
     wait_s
+}
+
+/// Longest wait for a frame between two looks for rayon work (see [`receive_helping`]).
+const HELP_POLL: std::time::Duration = std::time::Duration::from_micros(200);
+
+/// The next message of `rx`, `None` once the sender is gone. On a rayon worker (a run inside
+/// the pool) the wait runs the pool's pending jobs, which may be the loader's own parallel
+/// loops (the synthetic scene's renderer): blocking would take a worker away from them.
+fn receive_helping<T>(rx: &std::sync::mpsc::Receiver<T>) -> Option<T> {
+    use std::sync::mpsc::{RecvTimeoutError, TryRecvError};
+    if rayon::current_thread_index().is_none() {
+        return rx.recv().ok();
+    }
+    loop {
+        match rx.try_recv() {
+            Ok(v) => return Some(v),
+            Err(TryRecvError::Disconnected) => return None,
+            Err(TryRecvError::Empty) => {}
+        }
+        if rayon::yield_now() == Some(rayon::Yield::Executed) {
+            continue;
+        }
+        match rx.recv_timeout(HELP_POLL) {
+            Ok(v) => return Some(v),
+            Err(RecvTimeoutError::Disconnected) => return None,
+            Err(RecvTimeoutError::Timeout) => {}
+        }
+    }
 }
 
 /// Iterates over the frames of a dataset, loading each on demand.

@@ -180,8 +180,10 @@ pub struct SystemTuning {
     pub track_iters: usize,
     /// Gauss–Newton steps per tracking round (default [`DEFAULT_TRACK_BA_ITERS`]).
     pub track_ba_iters: usize,
-    /// Update rounds of the frontend per new keyframe (default [`DEFAULT_FRONTEND_ITERS`]).
-    pub frontend_iters: usize,
+    /// Update rounds of the frontend per new keyframe. Unset (the default), the mode's:
+    /// [`DEFAULT_FRONTEND_ITERS_RGBD`] in rgbd mode, [`DEFAULT_FRONTEND_ITERS`] in the others;
+    /// a value set here applies to every mode.
+    pub frontend_iters: Option<usize>,
     /// Most keyframes the frontend optimises per new keyframe; the smaller of this and
     /// `frontend.window` is used (default [`DEFAULT_FRONTEND_WINDOW`]).
     pub frontend_window: usize,
@@ -248,6 +250,12 @@ pub const DEFAULT_TRACK_ITERS: usize = 4;
 pub const DEFAULT_TRACK_BA_ITERS: usize = 2;
 /// Default frontend rounds per keyframe.
 pub const DEFAULT_FRONTEND_ITERS: usize = 4;
+/// Default frontend rounds per keyframe in rgbd mode, where the sensor's depth term anchors
+/// the window so that it settles in fewer rounds. TUM fr1/rpy, 120 frames, at rolling-shutter
+/// readouts of 29 / 30 / 31 ms: 2 rounds gave 13.6 / 14.1 / 15.7 mm and 0.81-0.88° at about
+/// 20 fps, 4 rounds 14.2 / 14.8 / 14.9 mm and 0.92-0.95° at 18 fps (mono needs its 4: 2 gave
+/// 30.2 mm and 1.48° there).
+pub const DEFAULT_FRONTEND_ITERS_RGBD: usize = 2;
 /// Default frontend window cap (keyframes): the weight-free operator's cost per edge is
 /// CPU-bound, and DROID's 25 makes the frontend dominate the run time.
 pub const DEFAULT_FRONTEND_WINDOW: usize = 8;
@@ -350,7 +358,7 @@ impl Default for SystemTuning {
         Self {
             track_iters: DEFAULT_TRACK_ITERS,
             track_ba_iters: DEFAULT_TRACK_BA_ITERS,
-            frontend_iters: DEFAULT_FRONTEND_ITERS,
+            frontend_iters: None,
             frontend_window: DEFAULT_FRONTEND_WINDOW,
             backend_iters: DEFAULT_BACKEND_ITERS,
             min_tracked_fraction: DEFAULT_MIN_TRACKED_FRACTION,
@@ -762,6 +770,14 @@ impl Slam {
         self.operator.pixelwise() && self.tuning.reuse_tol_cells > 0.0
     }
 
+    /// The frontend's update rounds per keyframe ([`SystemTuning::frontend_iters`]).
+    fn frontend_iters(&self) -> usize {
+        self.tuning.frontend_iters.unwrap_or(match self.mode {
+            SlamMode::Rgbd => DEFAULT_FRONTEND_ITERS_RGBD,
+            _ => DEFAULT_FRONTEND_ITERS,
+        })
+    }
+
     /// A correlation buffer of at least `len` values for one tracking or BA call (use
     /// `[..len]`), reusing the last call's allocation (give it back with
     /// [`Self::keep_corr_buffer`]): no fresh pages and no zero fill per call, and it only
@@ -1121,7 +1137,7 @@ impl Slam {
             if self.rig.is_some() {
                 // Stereo: the first keyframe's depth comes from its own stereo edge.
                 let t = Instant::now();
-                self.window_ba(0, 1, 0, 1, self.tuning.frontend_iters)?;
+                self.window_ba(0, 1, 0, 1, self.frontend_iters())?;
                 self.stages.frontend += secs_since(t);
             }
             return Ok(());
@@ -1609,7 +1625,7 @@ impl Slam {
             n,
             self.config.frontend.radius,
             1,
-            self.tuning.frontend_iters,
+            self.frontend_iters(),
         )
     }
 
