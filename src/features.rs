@@ -490,6 +490,34 @@ fn accumulate_taps<'a>(row: &mut [f32], kernel: &[f32], src: impl Fn(usize) -> &
     }
 }
 
+/// The horizontal blur of one row: `row[x] = Σ_t kernel[t] · padded[x + t]` ([`accumulate_taps`]
+/// on `row`, zeroed), with `padded` the row with `radius` replicated pixels each side.
+/// Compiled for AVX2+FMA too and picked at run time: the same operations in the same order,
+/// so the same bits (no fused multiply-adds are formed).
+#[multiversion::multiversion(targets("x86_64+avx2+fma"))]
+fn blur_row(row: &mut [f32], kernel: &[f32], padded: &[f32]) {
+    let w = row.len();
+    accumulate_taps(row, kernel, |t| &padded[t..t + w]);
+}
+
+/// The vertical blur of output row `y` from the horizontally blurred `tmp` (`h` rows of
+/// `row.len()`), rows clamped to the image, like [`blur_row`].
+#[multiversion::multiversion(targets("x86_64+avx2+fma"))]
+fn blur_column_row(
+    row: &mut [f32],
+    kernel: &[f32],
+    tmp: &[f32],
+    y: usize,
+    radius: isize,
+    h: usize,
+) {
+    let w = row.len();
+    accumulate_taps(row, kernel, |t| {
+        let sy = (y as isize + t as isize - radius).clamp(0, h as isize - 1) as usize;
+        &tmp[sy * w..(sy + 1) * w]
+    });
+}
+
 /// The normalised Gaussian of `sigma` truncated at [`GAUSS_TRUNCATE_SIGMAS`] (at least one
 /// tap each side): its radius and its `2 · radius + 1` taps.
 fn gaussian_kernel(sigma: f32) -> (isize, Vec<f32>) {
@@ -527,18 +555,14 @@ impl Plane {
                 for (i, p) in padded.iter_mut().enumerate() {
                     *p = src[clamp(i as isize - radius, w)];
                 }
-                let padded = &padded[..];
-                accumulate_taps(row, &kernel, |t| &padded[t..t + w]);
+                blur_row(row, &kernel, padded);
             },
         );
         // Vertical pass.
         let mut out = vec![0.0f32; w * h];
-        out.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
-            accumulate_taps(row, &kernel, |t| {
-                let sy = clamp(y as isize + t as isize - radius, h);
-                &tmp[sy * w..(sy + 1) * w]
-            });
-        });
+        out.par_chunks_mut(w)
+            .enumerate()
+            .for_each(|(y, row)| blur_column_row(row, &kernel, &tmp, y, radius, h));
         Plane {
             width: w,
             height: h,
