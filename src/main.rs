@@ -468,7 +468,11 @@ fn run(a: &RunArgs, backend: &BackendChoice, quiet: bool) -> Result<()> {
         .with_context(|| format!("opening {}", a.dir.display()))?;
     let (w, h) = probe.image_size();
     drop(probe);
-    let load = config.input.load_options(w, h);
+    let mut load = config.input.load_options(w, h);
+    // Only what the mode reads: depth for rgbd and for prior mode's simulated models (which
+    // degrade the true depth), the right image for stereo.
+    load.load_depth = matches!(mode, SlamMode::Rgbd | SlamMode::Prior);
+    load.load_right = mode == SlamMode::Stereo;
     let dataset = densa::io::open_dataset(&a.dir, format, &load)
         .with_context(|| format!("opening {}", a.dir.display()))?;
     run_and_report(

@@ -315,6 +315,32 @@ fn tum_shared_dataset() {
 }
 
 #[test]
+fn tum_without_depth_or_right_loads_only_the_images() {
+    // What `densa run` asks for in mono mode: the same images, no depth maps.
+    let Some(dir) = shared("tum_rgbd_fr1_rpy") else {
+        return;
+    };
+    let all = LoadOptions {
+        max_frames: Some(2),
+        ..LoadOptions::default()
+    };
+    let images_only = LoadOptions {
+        load_depth: false,
+        load_right: false,
+        ..all.clone()
+    };
+    let (a, b) = (
+        tum::open(&dir, &all).unwrap(),
+        tum::open(&dir, &images_only).unwrap(),
+    );
+    assert!(a.has_depth() && !b.has_depth());
+    let (fa, fb) = (a.frame(1).unwrap(), b.frame(1).unwrap());
+    assert!(fa.depth_m.is_some() && fb.depth_m.is_none());
+    assert_eq!(fa.image, fb.image);
+    assert_eq!(fa.tstamp_secs, fb.tstamp_secs);
+}
+
+#[test]
 fn tum_undistort_changes_pixels_but_not_intrinsics() {
     let Some(dir) = shared("tum_rgbd_fr1_rpy") else {
         return;

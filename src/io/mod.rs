@@ -239,6 +239,9 @@ pub struct LoadOptions {
     pub calibration: Option<Calibration>,
     /// Load the right image of stereo datasets. Default true.
     pub load_right: bool,
+    /// Load the depth maps of RGB-D datasets. Default true; without them the dataset has no
+    /// depth ([`Dataset::has_depth`]).
+    pub load_depth: bool,
     /// Frame rate for folders without `timestamps.txt`. Default [`DEFAULT_FOLDER_FPS`].
     pub folder_fps: f64,
     /// Rolling-shutter readout time of the source camera (first to last row, top to bottom),
@@ -259,6 +262,7 @@ impl Default for LoadOptions {
             undistort: false,
             calibration: None,
             load_right: true,
+            load_depth: true,
             folder_fps: DEFAULT_FOLDER_FPS,
             readout_s: 0.0,
         }

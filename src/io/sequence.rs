@@ -122,6 +122,7 @@ pub struct SequenceDataset {
     depth_scale: Option<f64>,
     ground_truth: Option<Trajectory>,
     load_right: bool,
+    load_depth: bool,
 }
 
 impl SequenceDataset {
@@ -204,6 +205,7 @@ impl SequenceDataset {
             depth_scale: parts.depth_scale,
             ground_truth: parts.ground_truth,
             load_right: options.load_right,
+            load_depth: options.load_depth,
             row_timing,
         })
     }
@@ -329,7 +331,9 @@ impl Dataset for SequenceDataset {
     }
 
     fn has_depth(&self) -> bool {
-        self.depth_scale.is_some() && self.frames.iter().all(|f| f.depth.is_some())
+        self.load_depth
+            && self.depth_scale.is_some()
+            && self.frames.iter().all(|f| f.depth.is_some())
     }
 
     fn timestamp_secs(&self, i: usize) -> Result<f64, DatasetError> {
@@ -355,7 +359,7 @@ impl Dataset for SequenceDataset {
             _ => None,
         };
         let depth_m = match (&src.depth, self.depth_scale) {
-            (Some(p), Some(scale)) => Some(self.load_depth(p, scale)?),
+            (Some(p), Some(scale)) if self.load_depth => Some(self.load_depth(p, scale)?),
             _ => None,
         };
         Ok(Frame {
