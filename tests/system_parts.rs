@@ -383,6 +383,16 @@ fn config_toml_overlay_changes_only_given_fields() {
 }
 
 #[test]
+fn frontend_rounds_are_unset_by_default_and_a_toml_value_round_trips() {
+    // Unset: each mode takes its own default (`Slam` picks 2 rounds in rgbd, 4 elsewhere).
+    assert_eq!(SlamConfig::tum().system.frontend_iters, None);
+    let c = SlamConfig::from_toml_str("[system]\nfrontend_iters = 3\n", Preset::Tum).unwrap();
+    assert_eq!(c.system.frontend_iters, Some(3));
+    let text = c.to_toml_string().unwrap();
+    assert_eq!(SlamConfig::from_toml_str(&text, Preset::Droid).unwrap(), c);
+}
+
+#[test]
 fn config_unknown_key_names_key_and_file() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("bad.toml");
