@@ -303,6 +303,63 @@ fn skipped_pixels_are_left_untouched_and_the_rest_unchanged() {
 }
 
 #[test]
+fn targets_pooled_once_give_the_same_lookup_and_are_checked() {
+    let (h, w, d) = (13, 11, 12);
+    let config = CorrConfig::default();
+    let feats = reference::random_features(9, 3, h, w, d);
+    let fmaps = FeatureMaps::new(&feats, 3, h, w, d).unwrap();
+    let coords = reference::stress_coords(10, 3, h, w);
+    let cpu = CpuCorr::new(config).unwrap();
+    let full = cpu.lookup_alt(&fmaps, &edges(), &coords).unwrap();
+    let pooled = cpu.pool_targets(&fmaps, &edges());
+    assert!(pooled.memory_bytes() > 0);
+    let mut out = vec![0.0f32; full.len()];
+    // Twice with the same pooled maps (as the rounds of one call do): the same bits.
+    for _ in 0..2 {
+        cpu.lookup_alt_pooled_into(
+            &fmaps,
+            &edges(),
+            &pooled,
+            &coords,
+            AltLevels::All,
+            None,
+            &mut out,
+        )
+        .unwrap();
+        assert_eq!(out, full);
+    }
+    // Pooled for the first edge only: edge (2, 0)'s target, frame 0, is missing.
+    let only_first = cpu.pool_targets(&fmaps, &edges()[..1]);
+    let err = cpu
+        .lookup_alt_pooled_into(
+            &fmaps,
+            &edges(),
+            &only_first,
+            &coords,
+            AltLevels::All,
+            None,
+            &mut out,
+        )
+        .unwrap_err();
+    assert!(err.to_string().contains("frame 0 pooled"), "{err}");
+    // Pooled from maps of another shape.
+    let small = FeatureMaps::new(&feats[..3 * (h - 1) * w * d], 3, h - 1, w, d).unwrap();
+    let other = cpu.pool_targets(&small, &edges());
+    let err = cpu
+        .lookup_alt_pooled_into(
+            &fmaps,
+            &edges(),
+            &other,
+            &coords,
+            AltLevels::All,
+            None,
+            &mut out,
+        )
+        .unwrap_err();
+    assert!(err.to_string().contains("pooled target maps"), "{err}");
+}
+
+#[test]
 fn lazy_levels_stop_at_the_first_interior_peak() {
     let (h, w, d) = (13, 11, 12);
     let config = CorrConfig::default();
