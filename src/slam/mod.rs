@@ -897,8 +897,8 @@ impl Slam {
     /// Bytes the keyframes hold (images, features, depths), plus the frames waiting for the
     /// refill (at most [`SystemTuning::refill_max_pending`]) and the operator outputs kept for
     /// reuse (the last BA's edges) and the correlation buffer kept between calls. Only the
-    /// newest `video.buffer` keyframes keep images and features, so this grows by a few KiB per keyframe beyond the buffer (pose, depths and
-    /// a thumbnail for the point cloud).
+    /// newest `video.buffer` keyframes keep images and features, so this grows by a few KiB
+    /// per keyframe beyond the buffer (pose, depths and a thumbnail for the point cloud).
     pub fn memory_bytes(&self) -> usize {
         self.target_cache.memory_bytes()
             + self.corr_scratch.capacity() * std::mem::size_of::<f32>()
