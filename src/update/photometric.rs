@@ -123,6 +123,9 @@ pub struct Refined {
     pub texture: f32,
 }
 
+/// Most patch pixels [`refine_cell`] handles (a stride of 16); larger strides are not refined.
+const MAX_PATCH: usize = 256;
+
 /// Independent accumulators of [`lane_sums`], so that the sums vectorise.
 const SUM_LANES: usize = 8;
 
@@ -167,16 +170,18 @@ pub fn refine_cell(
     start: [f32; 2],
     iterations: usize,
 ) -> Option<Refined> {
-    // The common strides as constants, so that the patch loops unroll and vectorise.
+    // The common strides as constants, so that the patch loops unroll and vectorise and the
+    // patch buffers are the patch's size (zeroing four 1 KiB buffers per cell showed in
+    // profiles).
     match stride {
-        8 => refine_cell_impl(source, target, 8, cx, cy, start, iterations),
-        4 => refine_cell_impl(source, target, 4, cx, cy, start, iterations),
-        s => refine_cell_impl(source, target, s, cx, cy, start, iterations),
+        8 => refine_cell_impl::<64>(source, target, 8, cx, cy, start, iterations),
+        4 => refine_cell_impl::<16>(source, target, 4, cx, cy, start, iterations),
+        s => refine_cell_impl::<MAX_PATCH>(source, target, s, cx, cy, start, iterations),
     }
 }
 
 #[inline(always)]
-fn refine_cell_impl(
+fn refine_cell_impl<const N: usize>(
     source: &Luma,
     target: &Luma,
     s: usize,
@@ -192,9 +197,9 @@ fn refine_cell_impl(
         return None;
     }
     let n = s * s;
-    let mut t = [0.0f32; 256];
-    let mut gx = [0.0f32; 256];
-    let mut gy = [0.0f32; 256];
+    let mut t = [0.0f32; N];
+    let mut gx = [0.0f32; N];
+    let mut gy = [0.0f32; N];
     if n > t.len() {
         return None;
     }
@@ -230,7 +235,7 @@ fn refine_cell_impl(
     let half = 0.5 * (s as f32 - 1.0);
     let mut qx = grid_to_px(start[0], s);
     let mut qy = grid_to_px(start[1], s);
-    let mut samples = [0.0f32; 256];
+    let mut samples = [0.0f32; N];
     let mut ncc = 0.0;
     let mut converged = false;
     for it in 0..=iterations {
