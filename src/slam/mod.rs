@@ -426,7 +426,6 @@ struct FrameData {
     features: FeatureMap,
     right: Option<(Luma, FeatureMap)>,
     sensor_disp: Option<Vec<f64>>,
-    color: RgbImage,
 }
 
 struct Keyframe {
@@ -438,6 +437,8 @@ struct Keyframe {
     /// Images and features released to bound memory (see [`Slam::memory_bytes`]); the pose
     /// and depths stay, but the keyframe no longer takes part in any BA.
     frozen: bool,
+    /// The image at grid resolution, for the point cloud's colours (made for keyframes only).
+    color: RgbImage,
 }
 
 impl FrameData {
@@ -452,13 +453,15 @@ impl FrameData {
                 .context
                 .as_ref()
                 .map_or(0, crate::net::ContextMaps::memory_bytes)
-            + self.color.as_raw().len()
     }
 }
 
 impl Keyframe {
     fn memory_bytes(&self) -> usize {
-        self.data.memory_bytes() + self.disp.len() * 8 + self.known.len()
+        self.data.memory_bytes()
+            + self.disp.len() * 8
+            + self.known.len()
+            + self.color.as_raw().len()
     }
 
     /// Drops everything a BA needs but the pose and depths.
@@ -963,8 +966,16 @@ impl Slam {
             features,
             right,
             sensor_disp,
-            color: image::imageops::thumbnail(&frame.image, self.gw as u32, self.gh as u32),
         })
+    }
+
+    /// `frame`'s image at grid resolution, the colours of a keyframe's points (timed as
+    /// feature work).
+    fn keyframe_color(&mut self, frame: &Frame) -> RgbImage {
+        let t = Instant::now();
+        let color = image::imageops::thumbnail(&frame.image, self.gw as u32, self.gh as u32);
+        self.stages.features += secs_since(t);
+        color
     }
 
     /// The motion from `frame`'s depth capture time to its image time under the current
@@ -1118,12 +1129,14 @@ impl Slam {
             }
             let (mut disp, mut known) = self.initial_disp(&data, None);
             self.stereo_start(&data, &mut disp, &mut known, true);
+            let color = self.keyframe_color(frame);
             self.keyframes.push(Keyframe {
                 data,
                 cam_from_world: Se3::IDENTITY,
                 disp,
                 known,
                 frozen: false,
+                color,
             });
             self.records.push(FrameRecord {
                 tstamp_secs: frame.tstamp_secs,
@@ -1209,12 +1222,14 @@ impl Slam {
             }
             let (mut disp, mut known) = self.initial_disp(&data, Some((r, pose)));
             self.stereo_start(&data, &mut disp, &mut known, false);
+            let color = self.keyframe_color(frame);
             self.keyframes.push(Keyframe {
                 data,
                 cam_from_world: pose,
                 disp,
                 known,
                 frozen: false,
+                color,
             });
             let k = self.keyframes.len() - 1;
             // Bounded memory: keyframes older than the buffer keep only pose and depths.
@@ -2034,7 +2049,7 @@ impl Slam {
                         || neighbours.iter().any(|&j| self.depth_agrees(j, p_w));
                     if consistent {
                         cloud.points.push(p_w.as_vec3().to_array());
-                        let c = kf.data.color.get_pixel(x as u32, y as u32);
+                        let c = kf.color.get_pixel(x as u32, y as u32);
                         cloud.colors.push([c[0], c[1], c[2]]);
                     }
                 }
