@@ -239,7 +239,7 @@ impl CpuCorr {
         skip: Option<&[bool]>,
         out: &mut [f32],
     ) -> Result<(), CorrError> {
-        fmaps.check_edges(edges)?;
+        // The edges are checked by the lookup (pooling skips out-of-range targets).
         let pooled = self.pool_targets(fmaps, edges);
         self.lookup_alt_pooled_into(fmaps, edges, &pooled, coords, levels, skip, out)
     }

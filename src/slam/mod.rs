@@ -396,14 +396,21 @@ pub struct StageSecs {
 
 /// What the correlation lookups of one tracking or BA call share over its rounds.
 struct RoundLookup<'a, 'g> {
-    /// The GPU's on-the-fly lookup, when BA runs there.
-    gpu: Option<&'a crate::corr::GpuCorr<'g>>,
+    /// Where the lookups run.
+    backend: LookupBackend<'a, 'g>,
     /// The call's feature maps.
     fmaps: &'a FeatureMaps<'a>,
     /// The call's edges.
     edges: &'a [CorrEdge],
-    /// The CPU's pooled target maps ([`crate::corr::CpuCorr::pool_targets`]).
-    pooled: Option<crate::corr::PooledTargets>,
+}
+
+/// The backend of a [`RoundLookup`].
+enum LookupBackend<'a, 'g> {
+    /// The GPU's on-the-fly lookup, when BA runs there.
+    Gpu(&'a crate::corr::GpuCorr<'g>),
+    /// The CPU's, with the target maps pooled once for the call
+    /// ([`crate::corr::CpuCorr::pool_targets`]).
+    Cpu(crate::corr::PooledTargets),
 }
 
 /// One processed frame.
@@ -816,19 +823,21 @@ impl Slam {
         fmaps: &'a FeatureMaps<'a>,
         edges: &'a [CorrEdge],
     ) -> RoundLookup<'a, 'g> {
+        let backend = match gpu {
+            Some(gpu) => LookupBackend::Gpu(gpu),
+            None => LookupBackend::Cpu(self.corr.pool_targets(fmaps, edges)),
+        };
         RoundLookup {
-            gpu,
+            backend,
             fmaps,
             edges,
-            pooled: gpu.is_none().then(|| self.corr.pool_targets(fmaps, edges)),
         }
     }
 
     /// One round's correlation lookup at `coords` into `corr`. With a `cache`, the pixels
     /// whose outputs it can reuse skip the lookup (the CPU leaves them untouched, the GPU
     /// reads 0 at their far coordinates) and the returned plan says which pixels the operator
-    /// must evaluate; without one every pixel is looked up. `lookup.pooled` (CPU only) are
-    /// the target maps pooled once for all rounds of a call.
+    /// must evaluate; without one every pixel is looked up.
     fn lookup_round(
         &self,
         cache: Option<&target_cache::TargetCache>,
@@ -862,17 +871,14 @@ impl Slam {
         out: &mut [f32],
     ) -> Result<(), SlamError> {
         let (fmaps, edges) = (lookup.fmaps, lookup.edges);
-        let Some(gpu) = lookup.gpu else {
-            let levels = self.operator.alt_levels();
-            match &lookup.pooled {
-                Some(pooled) => self
+        let gpu = match &lookup.backend {
+            LookupBackend::Gpu(gpu) => gpu,
+            LookupBackend::Cpu(pooled) => {
+                let levels = self.operator.alt_levels();
+                return Ok(self
                     .corr
-                    .lookup_alt_pooled_into(fmaps, edges, pooled, coords, levels, skip, out)?,
-                None => self
-                    .corr
-                    .lookup_alt_skipping_into(fmaps, edges, coords, levels, skip, out)?,
+                    .lookup_alt_pooled_into(fmaps, edges, pooled, coords, levels, skip, out)?);
             }
-            return Ok(());
         };
         use crate::corr::CorrBackend as _;
         let values = gpu.lookup_alt(fmaps, edges, coords)?;
