@@ -398,6 +398,25 @@ impl FeatureExtractor {
         let m = self.sites_px.len();
         let half = (sf - 1.0) * 0.5;
         let coarse_factor = cfg.coarse_factor;
+        // Where every site of every cell falls halfway between pixels (the default lattice
+        // at both strides), each sample is the 2x2 average, precomputed once per plane.
+        let offsets = self.sites_px.iter().flat_map(|&[ox, oy]| {
+            [[ox, oy], [coarse_factor * ox, coarse_factor * oy]]
+        });
+        let halfway = offsets.clone().all(|[ox, oy]| {
+            let (px, py) = (half + ox, half + oy);
+            px - px.floor() == 0.5 && py - py.floor() == 0.5
+        });
+        // Cells whose samples (and their right and lower neighbours) are all inside.
+        let (lo, hi) = offsets.fold(
+            ([f32::INFINITY; 2], [f32::NEG_INFINITY; 2]),
+            |(lo, hi), [ox, oy]| {
+                (
+                    [lo[0].min(ox), lo[1].min(oy)],
+                    [hi[0].max(ox), hi[1].max(oy)],
+                )
+            },
+        );
         let mut data = vec![0.0f32; gw * gh * dim];
         data.par_chunks_mut(gw * dim)
             .enumerate()
@@ -405,6 +424,24 @@ impl FeatureExtractor {
                 for (x, d) in row.chunks_mut(dim).enumerate() {
                     let cx = x as f32 * sf + half;
                     let cy = y as f32 * sf + half;
+                    let inside = cx + lo[0] >= 0.0
+                        && cy + lo[1] >= 0.0
+                        && cx + hi[0] + 1.0 <= (width - 1) as f32
+                        && cy + hi[1] + 1.0 <= (height - 1) as f32;
+                    if halfway && inside {
+                        // The same values as the bilinear samples below (weights ½ · ½).
+                        let at = |px: f32, py: f32| py as usize * width + px as usize;
+                        for (k, [ox, oy]) in self.sites_px.iter().enumerate() {
+                            let i = at(cx + ox, cy + oy);
+                            d[k] = fine.halfway(i);
+                            d[m + k] = gx.halfway(i);
+                            d[2 * m + k] = gy.halfway(i);
+                            d[3 * m + k] =
+                                coarse.halfway(at(cx + coarse_factor * ox, cy + coarse_factor * oy));
+                        }
+                        normalise_descriptor(d, m);
+                        continue;
+                    }
                     for (k, [ox, oy]) in self.sites_px.iter().enumerate() {
                         let (px, py) = (cx + ox, cy + oy);
                         d[k] = fine.bilinear(px, py);
@@ -601,6 +638,16 @@ impl Plane {
                 data: gy,
             },
         )
+    }
+
+    /// [`Self::bilinear`] at `(x + ½, y + ½)` for the pixel `i = y · w + x`, `x < w − 1`,
+    /// `y < h − 1`: the same operations with the weights ½.
+    #[inline(always)]
+    fn halfway(&self, i: usize) -> f32 {
+        let (d, w) = (&self.data, self.width);
+        let top = d[i] * 0.5 + d[i + 1] * 0.5;
+        let bottom = d[i + w] * 0.5 + d[i + w + 1] * 0.5;
+        top * 0.5 + bottom * 0.5
     }
 
     /// Bilinear sample at `(x, y)` pixels, coordinates clamped to the image.
