@@ -400,9 +400,10 @@ impl FeatureExtractor {
         let coarse_factor = cfg.coarse_factor;
         // Where every site of every cell falls halfway between pixels (the default lattice
         // at both strides), each sample is the 2x2 average, precomputed once per plane.
-        let offsets = self.sites_px.iter().flat_map(|&[ox, oy]| {
-            [[ox, oy], [coarse_factor * ox, coarse_factor * oy]]
-        });
+        let offsets = self
+            .sites_px
+            .iter()
+            .flat_map(|&[ox, oy]| [[ox, oy], [coarse_factor * ox, coarse_factor * oy]]);
         let halfway = offsets.clone().all(|[ox, oy]| {
             let (px, py) = (half + ox, half + oy);
             px - px.floor() == 0.5 && py - py.floor() == 0.5
@@ -436,8 +437,8 @@ impl FeatureExtractor {
                             d[k] = fine.halfway(i);
                             d[m + k] = gx.halfway(i);
                             d[2 * m + k] = gy.halfway(i);
-                            d[3 * m + k] =
-                                coarse.halfway(at(cx + coarse_factor * ox, cy + coarse_factor * oy));
+                            d[3 * m + k] = coarse
+                                .halfway(at(cx + coarse_factor * ox, cy + coarse_factor * oy));
                         }
                         normalise_descriptor(d, m);
                         continue;

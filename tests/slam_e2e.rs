@@ -482,6 +482,19 @@ fn rolling_shutter_rectification_beats_ignoring_it() {
 /// Readout of [`rolling_shutter_rectification_beats_ignoring_it`], seconds.
 const RS_TEST_READOUT_S: f64 = 0.1;
 
+/// BA rounds that look up and evaluate their edges one edge at a time (`system.corr_chunk_bytes`
+/// below one edge's correlations) give the same trajectory, to the bit, as one chunk of all.
+#[test]
+fn chunked_ba_rounds_give_the_same_trajectory() {
+    let (one, d1) = sim_run(SlamMode::Rgbd, 24);
+    let (chunked, d2) = sim_run_with(SlamMode::Rgbd, 24, |c| c.system.corr_chunk_bytes = 1);
+    let read = |d: &tempfile::TempDir| std::fs::read(d.path().join("trajectory.tum")).unwrap();
+    assert_eq!(one.tracked_frames, 24);
+    assert!(one.keyframes >= 3, "{} keyframes", one.keyframes);
+    assert_eq!(read(&d1), read(&d2));
+    assert_eq!(one.keyframes, chunked.keyframes);
+}
+
 /// Reusing the operator's per-pixel outputs between BA rounds (`system.reuse_tol_cells`)
 /// skips most of the correlation and operator work and keeps the accuracy of evaluating
 /// every pixel in every round.

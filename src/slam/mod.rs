@@ -93,6 +93,7 @@ use crate::gpu::GpuContext;
 use crate::io::{Frame, RowTiming};
 use crate::update::{
     ClassicalConfig, ClassicalOperator, EdgeFrames, EdgeImages, Luma, UpdateInput, UpdateOperator,
+    UpdateOutput,
 };
 use glam::{DVec2, DVec3};
 use image::RgbImage;
@@ -236,6 +237,13 @@ pub struct SystemTuning {
     /// reusing in tracking rounds too, with the other speed-ups of the same change; mono
     /// 29.7 → 26.6 mm).
     pub reuse_tol_cells: f64,
+    /// Bound on the correlation buffer of a BA round, bytes: with a pixelwise operator (the
+    /// weight-free one) the round looks up and evaluates its edges in chunks that fit (at
+    /// least one edge each), which gives the same outputs as one chunk. Default
+    /// [`CORR_SCRATCH_KEEP_BYTES`] (the frontend's windows fit in one chunk; the backend's
+    /// hundreds of edges took TUM fr1/rpy's peak RSS from 380 to 262 MiB and KITTI's from
+    /// 1040 to 620 MiB).
+    pub corr_chunk_bytes: usize,
     /// The weight-free operator's settings.
     pub operator: ClassicalConfig,
 }
@@ -370,6 +378,7 @@ impl Default for SystemTuning {
             rolling_shutter_span: DEFAULT_ROLLING_SHUTTER_SPAN,
             rolling_shutter_rekey: true,
             reuse_tol_cells: DEFAULT_REUSE_TOL_CELLS,
+            corr_chunk_bytes: CORR_SCRATCH_KEEP_BYTES,
             refill: true,
             refill_max_pending: DEFAULT_REFILL_MAX_PENDING,
             operator: ClassicalConfig::default(),
@@ -808,6 +817,17 @@ impl Slam {
         v
     }
 
+    /// Edges per lookup-and-operator chunk of a BA round over `edges` edges: as many as fit
+    /// [`SystemTuning::corr_chunk_bytes`] (at least one) for a pixelwise operator, whose outputs do
+    /// not depend on how the edges are grouped; all of them otherwise.
+    fn edges_per_chunk(&self, edges: usize) -> usize {
+        if !self.operator.pixelwise() {
+            return edges.max(1);
+        }
+        let per_edge = self.gh * self.gw * self.corr_config.channels() * std::mem::size_of::<f32>();
+        (self.tuning.corr_chunk_bytes / per_edge.max(1)).clamp(1, edges.max(1))
+    }
+
     /// Keeps `buffer` for the next call when it is at most [`CORR_SCRATCH_KEEP_BYTES`].
     fn keep_corr_buffer(&mut self, buffer: Vec<f32>) {
         if buffer.capacity() * std::mem::size_of::<f32>() <= CORR_SCRATCH_KEEP_BYTES {
@@ -852,7 +872,7 @@ impl Slam {
             Some(p) => (&p.lookup_coords[..], Some(&p.reuse[..])),
             None => (coords, None),
         };
-        self.corr_alt_into(lookup, at, skip, corr)?;
+        self.corr_alt_into(lookup, 0..lookup.edges.len(), at, skip, corr)?;
         Ok(plan)
     }
 
@@ -862,15 +882,17 @@ impl Slam {
     /// operator reads ([`crate::update::UpdateOperator::alt_levels`]); the GPU computes all of
     /// them, which gives the operator the same values. The CPU leaves the pixels `skip` names
     /// untouched (the GPU computes them; callers give them far coordinates, which read 0
-    /// cheaply).
+    /// cheaply). Only the edges in `edge_range` are looked up: `coords`, `skip` and `out`
+    /// hold theirs.
     fn corr_alt_into(
         &self,
         lookup: &RoundLookup<'_, '_>,
+        edge_range: std::ops::Range<usize>,
         coords: &[f32],
         skip: Option<&[bool]>,
         out: &mut [f32],
     ) -> Result<(), SlamError> {
-        let (fmaps, edges) = (lookup.fmaps, lookup.edges);
+        let (fmaps, edges) = (lookup.fmaps, &lookup.edges[edge_range]);
         let gpu = match &lookup.backend {
             LookupBackend::Gpu(gpu) => gpu,
             LookupBackend::Cpu(pooled) => {
@@ -1731,8 +1753,8 @@ impl Slam {
         let c = self.corr_config.channels();
         let mut coords = vec![0.0f32; ne * hw * 2];
         let mut valid = vec![false; ne * hw];
-        let mut corr_buffer = self.take_corr_buffer(ne * hw * c);
-        let corr = &mut corr_buffer[..ne * hw * c];
+        let chunk_edges = self.edges_per_chunk(ne);
+        let mut corr_buffer = self.take_corr_buffer(chunk_edges * hw * c);
         let sensor = if self.has_depth_term() {
             Some(SensorDepth {
                 disps: (start..end)
@@ -1783,14 +1805,11 @@ impl Slam {
                         vs,
                     );
                 });
-            let plan = self.lookup_round(
-                reuse_outputs.then_some(&self.target_cache),
-                &keys,
-                &lookup,
-                &coords,
-                &valid,
-                corr,
-            )?;
+            let plan = reuse_outputs.then(|| self.target_cache.plan(&keys, &coords, &valid));
+            let (at, skip) = match &plan {
+                Some(p) => (&p.lookup_coords[..], Some(&p.reuse[..])),
+                None => (&coords[..], None),
+            };
             let evaluated = plan.as_ref().map_or(&valid[..], |p| &p.evaluate[..]);
             let images: Vec<EdgeImages> = edges
                 .iter()
@@ -1817,8 +1836,33 @@ impl Slam {
                     }
                 })
                 .collect();
-            let input = self.update_input(ne, corr, &coords, evaluated, &images, &frames);
-            let mut out = self.operator.update(&input)?;
+            // The lookup and the operator edge chunk by edge chunk, so that the correlation
+            // buffer stays bounded (the backend's hundreds of edges would need hundreds of MiB).
+            let mut out = UpdateOutput {
+                delta: Vec::with_capacity(ne * hw * 2),
+                weight: Vec::with_capacity(ne * hw * 2),
+                eta: Vec::with_capacity(ne * hw),
+            };
+            for first in (0..ne).step_by(chunk_edges.max(1)) {
+                let r = first..(first + chunk_edges).min(ne);
+                let n = r.len();
+                let corr = &mut corr_buffer[..n * hw * c];
+                let (px, xy) = (r.start * hw..r.end * hw, r.start * hw * 2..r.end * hw * 2);
+                let chunk_skip = skip.map(|s| &s[px.clone()]);
+                self.corr_alt_into(&lookup, r.clone(), &at[xy.clone()], chunk_skip, corr)?;
+                let input = self.update_input(
+                    n,
+                    corr,
+                    &coords[xy],
+                    &evaluated[px],
+                    &images[r.clone()],
+                    &frames[r],
+                );
+                let part = self.operator.update(&input)?;
+                out.delta.extend_from_slice(&part.delta);
+                out.weight.extend_from_slice(&part.weight);
+                out.eta.extend_from_slice(&part.eta);
+            }
             if let Some(plan) = &plan {
                 self.target_reuse += self
                     .target_cache
