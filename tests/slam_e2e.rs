@@ -486,11 +486,15 @@ const RS_TEST_READOUT_S: f64 = 0.1;
 /// below one edge's correlations) give the same trajectory, to the bit, as one chunk of all.
 #[test]
 fn chunked_ba_rounds_give_the_same_trajectory() {
-    let (one, d1) = sim_run(SlamMode::Rgbd, 24);
-    let (chunked, d2) = sim_run_with(SlamMode::Rgbd, 24, |c| c.system.corr_chunk_bytes = 1);
+    // A low motion threshold, so that the window and the backend have several edges.
+    let (one, d1) = sim_run_with(SlamMode::Rgbd, 40, |c| c.filter.thresh_px = 0.5);
+    let (chunked, d2) = sim_run_with(SlamMode::Rgbd, 40, |c| {
+        c.filter.thresh_px = 0.5;
+        c.system.corr_chunk_bytes = 1;
+    });
     let read = |d: &tempfile::TempDir| std::fs::read(d.path().join("trajectory.tum")).unwrap();
-    assert_eq!(one.tracked_frames, 24);
-    assert!(one.keyframes >= 3, "{} keyframes", one.keyframes);
+    assert_eq!(one.tracked_frames, 40);
+    assert!(one.keyframes >= 4, "{} keyframes", one.keyframes);
     assert_eq!(read(&d1), read(&d2));
     assert_eq!(one.keyframes, chunked.keyframes);
 }
