@@ -399,7 +399,7 @@ impl FeatureExtractor {
         let half = (sf - 1.0) * 0.5;
         let coarse_factor = cfg.coarse_factor;
         // Where every site of every cell falls halfway between pixels (the default lattice
-        // at both strides), each sample is the 2x2 average, precomputed once per plane.
+        // at both strides), each sample is the average of its 2x2 pixels ([`Plane::halfway`]).
         let offsets = self
             .sites_px
             .iter()

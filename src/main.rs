@@ -12,14 +12,14 @@ use densa::sim::{SimConfig, SimDataset, SimPath, SimScene};
 use densa::slam::SlamMode;
 use densa::slam::output::{RunOptions, run_dataset};
 use indicatif::{ProgressBar, ProgressStyle};
+use std::path::PathBuf;
+use std::time::Instant;
+use tracing_subscriber::EnvFilter;
 
 /// mimalloc keeps freed pages for reuse: the per-frame image planes (a few hundred KiB each)
 /// otherwise go back to the kernel and fault in again, zeroed, on the next frame.
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
-use std::path::PathBuf;
-use std::time::Instant;
-use tracing_subscriber::EnvFilter;
 
 #[derive(Parser, Debug)]
 #[command(

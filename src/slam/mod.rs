@@ -241,8 +241,8 @@ pub struct SystemTuning {
     /// weight-free one) the round looks up and evaluates its edges in chunks that fit (at
     /// least one edge each), which gives the same outputs as one chunk. Default
     /// [`CORR_SCRATCH_KEEP_BYTES`] (the frontend's windows fit in one chunk; the backend's
-    /// hundreds of edges took TUM fr1/rpy's peak RSS from 380 to 262 MiB and KITTI's from
-    /// 1040 to 620 MiB).
+    /// hundreds of edges in one buffer had taken TUM fr1/rpy's peak RSS to 380 MiB, now
+    /// 262-331 MiB, and KITTI's to 1040 MiB, now 620-665 MiB).
     pub corr_chunk_bytes: usize,
     /// The weight-free operator's settings.
     pub operator: ClassicalConfig,
@@ -818,8 +818,8 @@ impl Slam {
     }
 
     /// Edges per lookup-and-operator chunk of a BA round over `edges` edges: as many as fit
-    /// [`SystemTuning::corr_chunk_bytes`] (at least one) for a pixelwise operator, whose outputs do
-    /// not depend on how the edges are grouped; all of them otherwise.
+    /// [`SystemTuning::corr_chunk_bytes`] (at least one) for a pixelwise operator, whose
+    /// outputs do not depend on how the edges are grouped; all of them otherwise.
     fn edges_per_chunk(&self, edges: usize) -> usize {
         if !self.operator.pixelwise() {
             return edges.max(1);
