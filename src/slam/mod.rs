@@ -868,12 +868,31 @@ impl Slam {
         corr: &mut [f32],
     ) -> Result<Option<target_cache::Plan>, SlamError> {
         let plan = cache.map(|c| c.plan(keys, coords, valid));
-        let (at, skip) = match &plan {
-            Some(p) => (&p.lookup_coords[..], Some(&p.reuse[..])),
-            None => (coords, None),
-        };
-        self.corr_alt_into(lookup, 0..lookup.edges.len(), at, skip, corr)?;
+        self.lookup_planned(lookup, plan.as_ref(), coords, 0..lookup.edges.len(), corr)?;
         Ok(plan)
+    }
+
+    /// The lookup of the edges in `edge_range` into `corr` (theirs only): at `plan`'s
+    /// coordinates, skipping its reused pixels, when there is a plan; at `coords` (all the
+    /// round's edges) otherwise.
+    fn lookup_planned(
+        &self,
+        lookup: &RoundLookup<'_, '_>,
+        plan: Option<&target_cache::Plan>,
+        coords: &[f32],
+        edge_range: std::ops::Range<usize>,
+        corr: &mut [f32],
+    ) -> Result<(), SlamError> {
+        let hw = self.gh * self.gw;
+        let (px, xy) = (
+            edge_range.start * hw..edge_range.end * hw,
+            2 * edge_range.start * hw..2 * edge_range.end * hw,
+        );
+        let (at, skip) = match plan {
+            Some(p) => (&p.lookup_coords[xy], Some(&p.reuse[px])),
+            None => (&coords[xy], None),
+        };
+        self.corr_alt_into(lookup, edge_range, at, skip, corr)
     }
 
     /// The backend's on-the-fly correlation lookup into `out` `[E, H, W, C]`: the GPU's when
@@ -1806,10 +1825,6 @@ impl Slam {
                     );
                 });
             let plan = reuse_outputs.then(|| self.target_cache.plan(&keys, &coords, &valid));
-            let (at, skip) = match &plan {
-                Some(p) => (&p.lookup_coords[..], Some(&p.reuse[..])),
-                None => (&coords[..], None),
-            };
             let evaluated = plan.as_ref().map_or(&valid[..], |p| &p.evaluate[..]);
             let images: Vec<EdgeImages> = edges
                 .iter()
@@ -1837,32 +1852,33 @@ impl Slam {
                 })
                 .collect();
             // The lookup and the operator edge chunk by edge chunk, so that the correlation
-            // buffer stays bounded (the backend's hundreds of edges would need hundreds of MiB).
-            let mut out = UpdateOutput {
-                delta: Vec::with_capacity(ne * hw * 2),
-                weight: Vec::with_capacity(ne * hw * 2),
-                eta: Vec::with_capacity(ne * hw),
-            };
-            for first in (0..ne).step_by(chunk_edges.max(1)) {
+            // buffer stays bounded (the backend's hundreds of edges would need hundreds of MiB);
+            // a single chunk (the frontend's case) keeps the operator's output as it is.
+            let mut out: Option<UpdateOutput> = None;
+            for first in (0..ne).step_by(chunk_edges) {
                 let r = first..(first + chunk_edges).min(ne);
                 let n = r.len();
                 let corr = &mut corr_buffer[..n * hw * c];
-                let (px, xy) = (r.start * hw..r.end * hw, r.start * hw * 2..r.end * hw * 2);
-                let chunk_skip = skip.map(|s| &s[px.clone()]);
-                self.corr_alt_into(&lookup, r.clone(), &at[xy.clone()], chunk_skip, corr)?;
+                self.lookup_planned(&lookup, plan.as_ref(), &coords, r.clone(), corr)?;
                 let input = self.update_input(
                     n,
                     corr,
-                    &coords[xy],
-                    &evaluated[px],
+                    &coords[2 * r.start * hw..2 * r.end * hw],
+                    &evaluated[r.start * hw..r.end * hw],
                     &images[r.clone()],
                     &frames[r],
                 );
                 let part = self.operator.update(&input)?;
-                out.delta.extend_from_slice(&part.delta);
-                out.weight.extend_from_slice(&part.weight);
-                out.eta.extend_from_slice(&part.eta);
+                match &mut out {
+                    None => out = Some(part),
+                    Some(o) => {
+                        o.delta.extend_from_slice(&part.delta);
+                        o.weight.extend_from_slice(&part.weight);
+                        o.eta.extend_from_slice(&part.eta);
+                    }
+                }
             }
+            let mut out = out.unwrap_or_default();
             if let Some(plan) = &plan {
                 self.target_reuse += self
                     .target_cache
