@@ -6,9 +6,12 @@
 use densa::Trajectory;
 use densa::geometry::{Intrinsics, Se3, So3};
 use densa::io::ply::{PointCloud, read_ply, write_ply};
-use densa::io::preprocess::CameraModel;
+use densa::io::preprocess::{
+    CameraModel, RemapTable, ResizeCrop, crop_depth, crop_rgb, remap_bilinear, remap_bilinear_rect,
+    remap_depth_nearest, resize_depth, resize_rgb,
+};
 use densa::io::{
-    CropRect, Dataset, DatasetError, DatasetFormat, LoadOptions, Resize, euroc, kitti,
+    CropRect, Dataset, DatasetError, DatasetFormat, DepthMap, LoadOptions, Resize, euroc, kitti,
     open_dataset, tum,
 };
 use glam::DVec3;
@@ -936,4 +939,219 @@ fn euroc_state_groundtruth_reads_w_first_quaternions() {
     assert_eq!(t.world_from_cam[0].translation, DVec3::new(1.0, 2.0, 3.0));
     assert!((t.stamps_secs[1] - t.stamps_secs[0] - 0.004_999_936).abs() < 1e-6);
     assert_eq!(euroc::ns_to_secs(1_500_000_000), 1.5);
+}
+
+/// The per-channel bilinear remap the loader used before [`remap_bilinear_rect`]'s blocks: the
+/// oracle for their bits.
+fn remap_reference(img: &RgbImage, table: &RemapTable) -> RgbImage {
+    let (w, h) = img.dimensions();
+    let mut out = RgbImage::new(table.width, table.height);
+    let (max_x, max_y) = ((w - 1) as f32, (h - 1) as f32);
+    for y in 0..table.height {
+        for x in 0..table.width {
+            let [u, v] = table.src_px[(y * table.width + x) as usize];
+            if !(u >= -0.5 && v >= -0.5 && u <= w as f32 - 0.5 && v <= h as f32 - 0.5) {
+                continue;
+            }
+            let (u, v) = (u.clamp(0.0, max_x), v.clamp(0.0, max_y));
+            let (x0, y0) = (u as u32, v as u32);
+            let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
+            let (fx, fy) = (u - x0 as f32, v - y0 as f32);
+            let at = |xx: u32, yy: u32, c: usize| f32::from(img.get_pixel(xx, yy)[c]);
+            let mut px = [0u8; 3];
+            for (c, o) in px.iter_mut().enumerate() {
+                let top = at(x0, y0, c) * (1.0 - fx) + at(x1, y0, c) * fx;
+                let bot = at(x0, y1, c) * (1.0 - fx) + at(x1, y1, c) * fx;
+                *o = (top * (1.0 - fy) + bot * fy + 0.5) as u8;
+            }
+            out.put_pixel(x, y, Rgb(px));
+        }
+    }
+    out
+}
+
+fn random_rgb(rng: &mut ChaCha8Rng, w: u32, h: u32) -> RgbImage {
+    RgbImage::from_fn(w, h, |_, _| Rgb([rng.random(), rng.random(), rng.random()]))
+}
+
+/// A table of `w × h` samples into a `sw × sh` source: inside, on and beyond the borders,
+/// exact pixel centres and halves, and NaN.
+fn random_table(rng: &mut ChaCha8Rng, w: u32, h: u32, sw: u32, sh: u32) -> RemapTable {
+    let src_px = (0..w * h)
+        .map(|_| {
+            let mut coord = |n: u32| match rng.random_range(0..8) {
+                0 => f32::NAN,
+                1 => -0.5,
+                2 => n as f32 - 0.5,
+                3 => rng.random_range(0..n) as f32,
+                4 => rng.random_range(0..n) as f32 + 0.5,
+                5 => rng.random_range(-2.0..n as f32 + 1.0),
+                _ => rng.random_range(-0.5..n as f32 - 0.5),
+            };
+            [coord(sw), coord(sh)]
+        })
+        .collect();
+    RemapTable {
+        width: w,
+        height: h,
+        src_width: sw,
+        src_height: sh,
+        src_px,
+    }
+}
+
+#[test]
+fn blocked_remap_is_bit_identical_to_the_per_channel_remap() {
+    let mut rng = ChaCha8Rng::seed_from_u64(SEED);
+    for (sw, sh, w, h) in [
+        (1, 1, 5, 3),
+        (2, 3, 9, 4),
+        (37, 23, 29, 17),
+        (64, 48, 64, 48),
+    ] {
+        let img = random_rgb(&mut rng, sw, sh);
+        let table = random_table(&mut rng, w, h, sw, sh);
+        let reference = remap_reference(&img, &table);
+        assert_eq!(
+            remap_bilinear(&img, &table),
+            reference,
+            "{sw}x{sh} -> {w}x{h}"
+        );
+        // A sub-rectangle: its pixels as the whole remap's, black elsewhere.
+        let (cols, rows) = (w / 3..w - w / 4, h / 4..h);
+        let part = remap_bilinear_rect(&img, &table, cols.clone(), rows.clone());
+        for (x, y, p) in part.enumerate_pixels() {
+            let want = if cols.contains(&x) && rows.contains(&y) {
+                *reference.get_pixel(x, y)
+            } else {
+                Rgb([0, 0, 0])
+            };
+            assert_eq!(*p, want, "{sw}x{sh} -> {w}x{h} at ({x}, {y})");
+        }
+    }
+}
+
+/// Every source size, resize and crop the plan has to get right: shrinking by fractions and
+/// by exactly 2, enlarging (bilinear, clamped at the border), one axis each way, no resize.
+type PlanCase = ((u32, u32), Option<(u32, u32)>, Option<CropRect>);
+
+const PLAN_CASES: [PlanCase; 7] = [
+    (
+        (64, 48),
+        Some((35, 25)),
+        Some(CropRect {
+            x0: 2,
+            y0: 1,
+            width: 31,
+            height: 23,
+        }),
+    ),
+    ((64, 48), Some((32, 24)), None),
+    (
+        (20, 15),
+        Some((47, 33)),
+        Some(CropRect {
+            x0: 5,
+            y0: 0,
+            width: 40,
+            height: 33,
+        }),
+    ),
+    (
+        (40, 30),
+        Some((17, 61)),
+        Some(CropRect {
+            x0: 0,
+            y0: 9,
+            width: 17,
+            height: 40,
+        }),
+    ),
+    (
+        (40, 30),
+        None,
+        Some(CropRect {
+            x0: 3,
+            y0: 4,
+            width: 30,
+            height: 20,
+        }),
+    ),
+    ((40, 30), None, None),
+    ((1, 1), Some((3, 2)), None),
+];
+
+#[test]
+fn resize_crop_plan_is_bit_identical_to_resizing_and_cropping() {
+    let mut rng = ChaCha8Rng::seed_from_u64(SEED + 1);
+    for ((sw, sh), resize, crop) in PLAN_CASES {
+        let plan = ResizeCrop::new(sw, sh, resize, crop).expect("valid plan");
+        let (rw, rh) = resize.unwrap_or((sw, sh));
+        let full_crop = crop.unwrap_or(CropRect {
+            x0: 0,
+            y0: 0,
+            width: rw,
+            height: rh,
+        });
+        let img = random_rgb(&mut rng, sw, sh);
+        let want = crop_rgb(&resize_rgb(&img, rw, rh), &full_crop);
+        assert_eq!(plan.rgb(&img), want, "{sw}x{sh} {resize:?} {crop:?}");
+        assert_eq!(plan.out_size(), want.dimensions());
+        // Pixels outside the source span the plan reports are never read.
+        let (cols, rows) = (plan.source_cols(), plan.source_rows());
+        let mut scrambled = img.clone();
+        for (x, y, p) in scrambled.enumerate_pixels_mut() {
+            if !(cols.contains(&x) && rows.contains(&y)) {
+                *p = Rgb([rng.random(), rng.random(), rng.random()]);
+            }
+        }
+        assert_eq!(
+            plan.rgb(&scrambled),
+            want,
+            "span of {sw}x{sh} {resize:?} {crop:?}"
+        );
+        // Depth: the nearest resize and the crop; through an undistortion-like table, the
+        // remap as well.
+        let depth = DepthMap {
+            width: sw,
+            height: sh,
+            data: (0..sw * sh)
+                .map(|_| rng.random_range(0.0..5.0f32))
+                .collect(),
+        };
+        let want = crop_depth(&resize_depth(&depth, rw, rh), &full_crop);
+        assert_eq!(plan.depth(&depth).data, want.data);
+        let table = random_table(&mut rng, sw, sh, sw, sh);
+        let want = crop_depth(
+            &resize_depth(&remap_depth_nearest(&depth, &table), rw, rh),
+            &full_crop,
+        );
+        let got = plan
+            .depth_gather(&table)
+            .apply(&depth)
+            .expect("source size");
+        assert_eq!((got.width, got.height), (want.width, want.height));
+        assert!(
+            got.data
+                .iter()
+                .zip(&want.data)
+                .all(|(a, b)| a.to_bits() == b.to_bits()),
+            "gathered depth of {sw}x{sh} {resize:?} {crop:?}"
+        );
+    }
+    // A crop that does not fit is an error, not a panic.
+    assert!(
+        ResizeCrop::new(
+            40,
+            30,
+            Some((20, 15)),
+            Some(CropRect {
+                x0: 5,
+                y0: 0,
+                width: 16,
+                height: 15
+            })
+        )
+        .is_err()
+    );
 }

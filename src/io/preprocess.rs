@@ -18,6 +18,12 @@
 //! - **Remap** by inverse mapping: for each output pixel the table stores the source pixel it
 //!   samples (`NaN` when the ray points behind the camera). RGB uses bilinear sampling;
 //!   depth uses nearest. Samples outside `[−½, w − ½] × [−½, h − ½]` give black / invalid.
+//! - **The loader's plan** ([`ResizeCrop`]): the resize and crop are fixed per dataset, so
+//!   only the crop's pixels are resized, from the source rows and columns they read, and only
+//!   those are remapped ([`remap_bilinear_rect`]); depth's nearest remap, resize and crop
+//!   compose into one gather ([`DepthGather`]). Every step gives the same bits as the
+//!   whole-image steps above (`tests/io_formats.rs`; TUM preset, `cargo bench --bench
+//!   preprocess`).
 //! - **Stereo rectification** (Bouguet, as OpenCV's `stereoRectify`): with
 //!   `right_from_left = (R, t)`, `om = Log(R)`, `r_r = Exp(−om/2)`, `t' = r_r t`; `w_R`
 //!   rotates `t'` onto the x axis. Then `rect_l_from_left = w_R r_rᵀ`,
@@ -338,6 +344,270 @@ pub fn resize_rgb(img: &RgbImage, width: u32, height: u32) -> RgbImage {
     RgbImage::from_raw(width, height, out).unwrap_or_else(|| RgbImage::new(width, height))
 }
 
+/// A resize ([`resize_rgb`], [`resize_depth`]) followed by a crop ([`crop_rgb`],
+/// [`crop_depth`]), fixed for one source size: only the crop's pixels are computed, from the
+/// source rows and columns they read ([`ResizeCrop::source_cols`], [`ResizeCrop::source_rows`]),
+/// and the results are the same bits as resizing the whole image and cropping it.
+#[derive(Clone, Debug)]
+pub struct ResizeCrop {
+    src_w: u32,
+    src_h: u32,
+    /// The size after the resize.
+    resize_to: (u32, u32),
+    resized: bool,
+    crop: CropRect,
+    /// Per output column, its first source column and the taps' weights.
+    x_taps: Vec<(usize, Vec<f32>)>,
+    /// Per output row, its first source row and the taps' weights.
+    y_taps: Vec<(usize, Vec<f32>)>,
+    /// Per output column / row, the nearest source column / row (depth).
+    x_nearest: Vec<usize>,
+    y_nearest: Vec<usize>,
+}
+
+/// The taps of `axis_taps` for output indices `range`, as (first source index, weights): the
+/// taps of one output are consecutive source indices, except that a bilinear tap at the last
+/// pixel repeats it (see [`clamp_tap`]).
+fn contiguous_taps(n_src: u32, n_dst: u32, range: std::ops::Range<u32>) -> Vec<(usize, Vec<f32>)> {
+    let all = axis_taps(n_src, n_dst);
+    all[range.start as usize..range.end as usize]
+        .iter()
+        .map(|taps| {
+            let first = taps.first().map_or(0, |t| t.0);
+            debug_assert!(
+                taps.iter()
+                    .enumerate()
+                    .all(|(i, &(k, _))| k == clamp_tap(first, i, n_src))
+            );
+            (first, taps.iter().map(|t| t.1).collect())
+        })
+        .collect()
+}
+
+impl ResizeCrop {
+    /// The plan for `(src_w, src_h)` images resized to `resize` (none: kept) and then cropped
+    /// to `crop` (none: kept); the crop must fit the resized size ([`CropRect::check`]).
+    pub fn new(
+        src_w: u32,
+        src_h: u32,
+        resize: Option<(u32, u32)>,
+        crop: Option<CropRect>,
+    ) -> Result<Self, DatasetError> {
+        let (rw, rh) = resize.unwrap_or((src_w, src_h));
+        let resized = (rw, rh) != (src_w, src_h) && src_w > 0 && src_h > 0;
+        let crop = crop.unwrap_or(CropRect {
+            x0: 0,
+            y0: 0,
+            width: rw,
+            height: rh,
+        });
+        crop.check(rw, rh)?;
+        let cols = crop.x0..crop.x0 + crop.width;
+        let rows = crop.y0..crop.y0 + crop.height;
+        let (x_taps, y_taps, x_nearest, y_nearest) = if resized {
+            (
+                contiguous_taps(src_w, rw, cols.clone()),
+                contiguous_taps(src_h, rh, rows.clone()),
+                cols.clone().map(|x| nearest_index(x, src_w, rw)).collect(),
+                rows.clone().map(|y| nearest_index(y, src_h, rh)).collect(),
+            )
+        } else {
+            (
+                cols.clone().map(|x| (x as usize, vec![1.0])).collect(),
+                rows.clone().map(|y| (y as usize, vec![1.0])).collect(),
+                cols.map(|x| x as usize).collect(),
+                rows.map(|y| y as usize).collect(),
+            )
+        };
+        Ok(Self {
+            src_w,
+            src_h,
+            resize_to: (rw, rh),
+            resized,
+            crop,
+            x_taps,
+            y_taps,
+            x_nearest,
+            y_nearest,
+        })
+    }
+
+    /// The output size.
+    pub fn out_size(&self) -> (u32, u32) {
+        (self.crop.width, self.crop.height)
+    }
+
+    /// The source columns the RGB output reads.
+    pub fn source_cols(&self) -> std::ops::Range<u32> {
+        taps_span(&self.x_taps, self.src_w)
+    }
+
+    /// The source rows the RGB output reads.
+    pub fn source_rows(&self) -> std::ops::Range<u32> {
+        taps_span(&self.y_taps, self.src_h)
+    }
+
+    /// Resizes and crops `img` (which must be `src_w × src_h`; another size is resized and
+    /// cropped the slow way, by [`resize_rgb`] and [`crop_rgb`]).
+    pub fn rgb(&self, img: &RgbImage) -> RgbImage {
+        if img.dimensions() != (self.src_w, self.src_h) {
+            let (w, h) = self.resize_to;
+            return crop_rgb(&resize_rgb(img, w, h), &self.crop);
+        }
+        if !self.resized {
+            let full = self.crop.x0 == 0
+                && self.crop.y0 == 0
+                && (self.crop.width, self.crop.height) == (self.src_w, self.src_h);
+            return if full {
+                img.clone()
+            } else {
+                crop_rgb(img, &self.crop)
+            };
+        }
+        let src = img.as_raw();
+        let src_row = self.src_w as usize * RGB_CHANNELS;
+        let (ow, oh) = self.out_size();
+        let row_len = ow as usize * RGB_CHANNELS;
+        let rows = self.source_rows();
+        let first_row = rows.start as usize;
+        // Horizontal pass over the source rows the output reads, f32 (as `resize_rgb`).
+        let mut tmp = vec![0.0f32; rows.len() * row_len];
+        tmp.par_chunks_mut(row_len.max(1))
+            .enumerate()
+            .for_each(|(r, out)| {
+                let y = first_row + r;
+                let srow = &src[y * src_row..(y + 1) * src_row];
+                for ((first, weights), o) in self.x_taps.iter().zip(out.chunks_exact_mut(3)) {
+                    let mut acc = [-0.0f32; RGB_CHANNELS];
+                    for (i, &wgt) in weights.iter().enumerate() {
+                        let k = clamp_tap(*first, i, self.src_w);
+                        let px = &srow[k * RGB_CHANNELS..k * RGB_CHANNELS + RGB_CHANNELS];
+                        for c in 0..RGB_CHANNELS {
+                            acc[c] += wgt * f32::from(px[c]);
+                        }
+                    }
+                    o.copy_from_slice(&acc);
+                }
+            });
+        let mut out = vec![0u8; oh as usize * row_len];
+        out.par_chunks_mut(row_len.max(1))
+            .zip(self.y_taps.par_iter())
+            .for_each(|(orow, (first, weights))| {
+                for (i, o) in orow.iter_mut().enumerate() {
+                    let mut acc = -0.0f32;
+                    for (t, &wgt) in weights.iter().enumerate() {
+                        let k = clamp_tap(*first, t, self.src_h) - first_row;
+                        acc += wgt * tmp[k * row_len + i];
+                    }
+                    *o = round_to_u8(acc);
+                }
+            });
+        RgbImage::from_raw(ow, oh, out).unwrap_or_else(|| RgbImage::new(ow, oh))
+    }
+
+    /// Resizes (nearest) and crops a depth map of `src_w × src_h` (another size: the slow way,
+    /// [`resize_depth`] and [`crop_depth`]).
+    pub fn depth(&self, d: &DepthMap) -> DepthMap {
+        if (d.width, d.height) != (self.src_w, self.src_h) {
+            let (w, h) = self.resize_to;
+            return crop_depth(&resize_depth(d, w, h), &self.crop);
+        }
+        let (ow, oh) = self.out_size();
+        let mut data = vec![0.0f32; ow as usize * oh as usize];
+        data.par_chunks_mut(ow.max(1) as usize)
+            .zip(self.y_nearest.par_iter())
+            .for_each(|(row, &sy)| {
+                let srow = &d.data[sy * d.width as usize..(sy + 1) * d.width as usize];
+                for (o, &sx) in row.iter_mut().zip(&self.x_nearest) {
+                    *o = srow[sx];
+                }
+            });
+        DepthMap {
+            width: ow,
+            height: oh,
+            data,
+        }
+    }
+
+    /// For depth through `table` (nearest, [`remap_depth_nearest`]) and then this plan: per
+    /// output pixel, the index of the source depth pixel it copies (`None`: invalid), for
+    /// source depth maps of `table.src_width × table.src_height`.
+    pub fn depth_gather(&self, table: &RemapTable) -> DepthGather {
+        let (ow, oh) = self.out_size();
+        let mut src_index = vec![None; ow as usize * oh as usize];
+        let (sw, sh) = (table.src_width, table.src_height);
+        for (row, &sy) in src_index
+            .chunks_exact_mut(ow.max(1) as usize)
+            .zip(&self.y_nearest)
+        {
+            for (o, &sx) in row.iter_mut().zip(&self.x_nearest) {
+                let Some(p) = table.get(sx as u32, sy as u32) else {
+                    continue;
+                };
+                // As `remap_depth_nearest`: `p + ½` truncated, for `p ≥ −½`.
+                if p[0] >= -0.5 && p[1] >= -0.5 {
+                    let (u, v) = ((p[0] + 0.5) as u32, (p[1] + 0.5) as u32);
+                    if u < sw && v < sh {
+                        *o = Some(v * sw + u);
+                    }
+                }
+            }
+        }
+        DepthGather {
+            width: ow,
+            height: oh,
+            src_width: sw,
+            src_height: sh,
+            src_index,
+        }
+    }
+}
+
+/// Source index of tap `i` of a run starting at `first`, clamped to `n` (bilinear taps at
+/// the border repeat the last pixel).
+#[inline(always)]
+fn clamp_tap(first: usize, i: usize, n: u32) -> usize {
+    (first + i).min(n as usize - 1)
+}
+
+/// The source span `[min first, max last + 1)` of a list of tap runs over `n` source pixels
+/// (runs clamped as [`clamp_tap`]).
+fn taps_span(taps: &[(usize, Vec<f32>)], n: u32) -> std::ops::Range<u32> {
+    let lo = taps.iter().map(|t| t.0).min().unwrap_or(0);
+    let hi = taps.iter().map(|t| t.0 + t.1.len()).max().unwrap_or(0);
+    lo as u32..(hi as u32).min(n)
+}
+
+/// A fixed per-pixel copy from a source depth map ([`ResizeCrop::depth_gather`]): the
+/// undistortion, resize and crop of depth (all nearest) in one pass.
+#[derive(Clone, Debug)]
+pub struct DepthGather {
+    width: u32,
+    height: u32,
+    src_width: u32,
+    src_height: u32,
+    src_index: Vec<Option<u32>>,
+}
+
+impl DepthGather {
+    /// The output depth map of source map `d`, or `None` when `d` is not the source size.
+    pub fn apply(&self, d: &DepthMap) -> Option<DepthMap> {
+        if (d.width, d.height) != (self.src_width, self.src_height) {
+            return None;
+        }
+        let data = self
+            .src_index
+            .iter()
+            .map(|i| i.map_or(0.0, |i| d.data[i as usize]))
+            .collect();
+        Some(DepthMap {
+            width: self.width,
+            height: self.height,
+            data,
+        })
+    }
+}
+
 /// Nearest source index of output index `i` for a 1-D resample `n_src → n_dst`.
 fn nearest_index(i: u32, n_src: u32, n_dst: u32) -> usize {
     let s = f64::from(n_dst) / f64::from(n_src);
@@ -462,47 +732,138 @@ pub fn undistort_map(src: &CameraModel) -> RemapTable {
 
 /// Remaps an RGB image through `table` with bilinear sampling; outside samples are black.
 pub fn remap_bilinear(img: &RgbImage, table: &RemapTable) -> RgbImage {
+    remap_bilinear_rect(img, table, 0..table.width, 0..table.height)
+}
+
+/// [`remap_bilinear`] computed only for the output columns `cols` and rows `rows` (clipped to
+/// the table); the other output pixels are black. Those computed are the same bits as
+/// [`remap_bilinear`]'s.
+pub fn remap_bilinear_rect(
+    img: &RgbImage,
+    table: &RemapTable,
+    cols: std::ops::Range<u32>,
+    rows: std::ops::Range<u32>,
+) -> RgbImage {
     let (w, h) = img.dimensions();
     let src = img.as_raw();
-    let row_len = table.width as usize * RGB_CHANNELS;
+    let tw = table.width as usize;
+    let row_len = tw * RGB_CHANNELS;
     let mut out = vec![0u8; table.height as usize * row_len];
-    if w == 0 || h == 0 {
+    let (x_lo, x_hi) = (cols.start.min(table.width), cols.end.min(table.width));
+    let (y_lo, y_hi) = (rows.start.min(table.height), rows.end.min(table.height));
+    if w == 0 || h == 0 || x_lo >= x_hi || y_lo >= y_hi {
         return RgbImage::from_raw(table.width, table.height, out)
             .unwrap_or_else(|| RgbImage::new(table.width, table.height));
     }
-    let max_x = (w - 1) as f32;
-    let max_y = (h - 1) as f32;
+    let (wu, hu) = (w as usize, h as usize);
     out.par_chunks_mut(row_len.max(1))
         .enumerate()
+        .skip(y_lo as usize)
+        .take((y_hi - y_lo) as usize)
         .for_each(|(y, orow)| {
-            let trow = &table.src_px[y * table.width as usize..(y + 1) * table.width as usize];
-            for (x, p) in trow.iter().enumerate() {
-                let [u, v] = *p;
-                if !(u >= -0.5 && v >= -0.5 && u <= w as f32 - 0.5 && v <= h as f32 - 0.5) {
-                    continue;
-                }
-                let u = u.clamp(0.0, max_x);
-                let v = v.clamp(0.0, max_y);
-                // Non-negative after the clamp: truncation is the floor.
-                let x0 = u as usize;
-                let y0 = v as usize;
-                let x1 = (x0 + 1).min(w as usize - 1);
-                let y1 = (y0 + 1).min(h as usize - 1);
-                let fx = u - x0 as f32;
-                let fy = v - y0 as f32;
-                let at = |xx: usize, yy: usize, c: usize| {
-                    f32::from(src[(yy * w as usize + xx) * RGB_CHANNELS + c])
-                };
-                for c in 0..RGB_CHANNELS {
-                    let top = at(x0, y0, c) * (1.0 - fx) + at(x1, y0, c) * fx;
-                    let bot = at(x0, y1, c) * (1.0 - fx) + at(x1, y1, c) * fx;
-                    let val = top * (1.0 - fy) + bot * fy;
-                    orow[x * RGB_CHANNELS + c] = round_to_u8(val);
-                }
-            }
+            let trow = &table.src_px[y * tw + x_lo as usize..y * tw + x_hi as usize];
+            let orow = &mut orow[x_lo as usize * RGB_CHANNELS..x_hi as usize * RGB_CHANNELS];
+            remap_row_bilinear(src, wu, hu, trow, orow);
         });
     RgbImage::from_raw(table.width, table.height, out)
         .unwrap_or_else(|| RgbImage::new(table.width, table.height))
+}
+
+/// Pixels per block of [`remap_row_bilinear`] (one AVX2 register of f32).
+const REMAP_LANES: usize = 8;
+
+/// One output row of [`remap_bilinear_rect`]: the samples `trow` of the `w × h` RGB image
+/// `src` into `orow` (3 bytes per sample; outside samples are left as they are). Blocks of
+/// [`REMAP_LANES`] samples compute each channel lane-wise with the same operations, in the
+/// same order, as the per-sample loop of the remainder, so the bits are the same; the sum is
+/// in `[0, 255]` (a convex combination of bytes), where `(v + ½) as i32` is the saturating
+/// `as u8` of [`round_to_u8`].
+#[multiversion::multiversion(targets("x86_64+avx2+fma"))]
+fn remap_row_bilinear(src: &[u8], w: usize, h: usize, trow: &[[f32; 2]], orow: &mut [u8]) {
+    const L: usize = REMAP_LANES;
+    const C: usize = RGB_CHANNELS;
+    let max_x = (w - 1) as f32;
+    let max_y = (h - 1) as f32;
+    let (lim_x, lim_y) = (w as f32 - 0.5, h as f32 - 0.5);
+    let src_row = w * C;
+    let inside = |u: f32, v: f32| u >= -0.5 && v >= -0.5 && u <= lim_x && v <= lim_y;
+    // Source offsets of the four taps and the fractions of a sample (NaN clamps to index 0;
+    // it is outside, so never written).
+    let taps = |u: f32, v: f32| {
+        let u = u.clamp(0.0, max_x);
+        let v = v.clamp(0.0, max_y);
+        // Non-negative after the clamp: truncation is the floor.
+        let x0 = u as usize;
+        let y0 = v as usize;
+        let x1 = (x0 + 1).min(w - 1);
+        let y1 = (y0 + 1).min(h - 1);
+        let fx = u - x0 as f32;
+        let fy = v - y0 as f32;
+        (
+            [
+                y0 * src_row + x0 * C,
+                y0 * src_row + x1 * C,
+                y1 * src_row + x0 * C,
+                y1 * src_row + x1 * C,
+            ],
+            fx,
+            fy,
+        )
+    };
+    let mut blocks = trow.chunks_exact(L);
+    let mut out_blocks = orow.chunks_exact_mut(L * C);
+    for (tb, ob) in (&mut blocks).zip(&mut out_blocks) {
+        let mut mask = [false; L];
+        let mut fx = [0.0f32; L];
+        let mut fy = [0.0f32; L];
+        let mut px = [[[0.0f32; L]; 4]; C];
+        for l in 0..L {
+            let [u, v] = tb[l];
+            mask[l] = inside(u, v);
+            let (offs, ax, ay) = taps(u, v);
+            fx[l] = ax;
+            fy[l] = ay;
+            for (t, &o) in offs.iter().enumerate() {
+                for c in 0..C {
+                    px[c][t][l] = f32::from(src[o + c]);
+                }
+            }
+        }
+        let mut val = [[0u8; L]; C];
+        for c in 0..C {
+            for l in 0..L {
+                let (gx, gy) = (1.0 - fx[l], 1.0 - fy[l]);
+                let top = px[c][0][l] * gx + px[c][1][l] * fx[l];
+                let bot = px[c][2][l] * gx + px[c][3][l] * fx[l];
+                val[c][l] = (top * gy + bot * fy[l] + 0.5) as i32 as u8;
+            }
+        }
+        for l in 0..L {
+            if mask[l] {
+                for c in 0..C {
+                    ob[l * C + c] = val[c][l];
+                }
+            }
+        }
+    }
+    for (p, o) in blocks
+        .remainder()
+        .iter()
+        .zip(out_blocks.into_remainder().chunks_exact_mut(C))
+    {
+        let [u, v] = *p;
+        if !inside(u, v) {
+            continue;
+        }
+        let (offs, fx, fy) = taps(u, v);
+        let (gx, gy) = (1.0 - fx, 1.0 - fy);
+        for c in 0..C {
+            let at = |t: usize| f32::from(src[offs[t] + c]);
+            let top = at(0) * gx + at(1) * fx;
+            let bot = at(2) * gx + at(3) * fx;
+            o[c] = round_to_u8(top * gy + bot * fy);
+        }
+    }
 }
 
 /// Remaps a depth map through `table` with nearest sampling; outside samples are invalid.

@@ -4,8 +4,8 @@
 
 use super::image_io::{check_size, load_depth_u16, load_rgb};
 use super::preprocess::{
-    Calibration, CropRect, RemapTable, StereoRectification, crop_depth, crop_rgb, remap_bilinear,
-    remap_depth_nearest, resize_depth, resize_rgb,
+    Calibration, CropRect, DepthGather, RemapTable, ResizeCrop, StereoRectification,
+    remap_bilinear_rect, remap_depth_nearest,
 };
 use super::{Dataset, DatasetError, DepthMap, Frame, LoadOptions, RowTiming, StereoRig};
 use crate::Trajectory;
@@ -113,8 +113,10 @@ pub struct SequenceDataset {
     source_indices: Vec<usize>,
     source_size: (u32, u32),
     geometry: SourceGeometry,
-    resize_to: Option<(u32, u32)>,
-    crop: Option<CropRect>,
+    /// The resize and crop after the undistortion or rectification.
+    resize_crop: ResizeCrop,
+    /// Depth's undistortion, resize and crop in one copy (undistorted RGB-D).
+    depth_gather: Option<DepthGather>,
     intrinsics: Intrinsics,
     out_size: (u32, u32),
     /// Rolling-shutter timing of the delivered frames (`LoadOptions::readout_s`).
@@ -192,14 +194,21 @@ impl SequenceDataset {
         }
         let row_timing =
             Self::row_timing(options.readout_s, &parts.geometry, h0, resize_to, &crop)?;
+        let resize_crop = ResizeCrop::new(w0, h0, resize_to, crop)?;
+        let depth_gather = match &parts.geometry {
+            SourceGeometry::Undistort { map, .. } if options.load_depth => {
+                Some(resize_crop.depth_gather(map))
+            }
+            _ => None,
+        };
         Ok(Self {
             name: parts.name,
             frames,
             source_indices,
             source_size: parts.source_size,
             geometry: parts.geometry,
-            resize_to,
-            crop,
+            resize_crop,
+            depth_gather,
             intrinsics: k,
             out_size: size,
             depth_scale: parts.depth_scale,
@@ -267,45 +276,36 @@ impl SequenceDataset {
         self.source_size
     }
 
-    fn finish_rgb(&self, img: RgbImage) -> RgbImage {
-        let img = match self.resize_to {
-            Some((w, h)) => resize_rgb(&img, w, h),
-            None => img,
-        };
-        match &self.crop {
-            Some(c) => crop_rgb(&img, c),
-            None => img,
-        }
-    }
-
     fn load_image(&self, path: &std::path::Path, right: bool) -> Result<RgbImage, DatasetError> {
         let img = load_rgb(path)?;
         check_size(path, img.dimensions(), self.source_size)?;
+        // Only the pixels the resize and crop read are remapped.
+        let (cols, rows) = (
+            self.resize_crop.source_cols(),
+            self.resize_crop.source_rows(),
+        );
         let img = match &self.geometry {
-            SourceGeometry::Undistort { map, .. } => remap_bilinear(&img, map),
+            SourceGeometry::Undistort { map, .. } => remap_bilinear_rect(&img, map, cols, rows),
             SourceGeometry::Rectify(r) => {
-                remap_bilinear(&img, if right { &r.right_map } else { &r.left_map })
+                let map = if right { &r.right_map } else { &r.left_map };
+                remap_bilinear_rect(&img, map, cols, rows)
             }
             _ => img,
         };
-        Ok(self.finish_rgb(img))
+        Ok(self.resize_crop.rgb(&img))
     }
 
     fn load_depth(&self, path: &std::path::Path, scale: f64) -> Result<DepthMap, DatasetError> {
         let d = load_depth_u16(path, scale)?;
         check_size(path, (d.width, d.height), self.source_size)?;
+        if let Some(out) = self.depth_gather.as_ref().and_then(|g| g.apply(&d)) {
+            return Ok(out);
+        }
         let d = match &self.geometry {
             SourceGeometry::Undistort { map, .. } => remap_depth_nearest(&d, map),
             _ => d,
         };
-        let d = match self.resize_to {
-            Some((w, h)) => resize_depth(&d, w, h),
-            None => d,
-        };
-        Ok(match &self.crop {
-            Some(c) => crop_depth(&d, c),
-            None => d,
-        })
+        Ok(self.resize_crop.depth(&d))
     }
 }
 
