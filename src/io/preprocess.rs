@@ -813,19 +813,38 @@ fn remap_row_bilinear(src: &[u8], w: usize, h: usize, trow: &[[f32; 2]], orow: &
     let mut blocks = trow.chunks_exact(L);
     let mut out_blocks = orow.chunks_exact_mut(L * C);
     for (tb, ob) in (&mut blocks).zip(&mut out_blocks) {
+        // Lane-wise: the inside mask, the clamped positions (0 where outside, so that NaN
+        // never reaches the conversions), their floors and fractions, the taps' offsets.
         let mut mask = [false; L];
         let mut fx = [0.0f32; L];
         let mut fy = [0.0f32; L];
-        let mut px = [[[0.0f32; L]; 4]; C];
+        let mut offs = [[0usize; L]; 4];
         for l in 0..L {
             let [u, v] = tb[l];
             mask[l] = inside(u, v);
-            let (offs, ax, ay) = taps(u, v);
-            fx[l] = ax;
-            fy[l] = ay;
-            for (t, &o) in offs.iter().enumerate() {
+            let u = if mask[l] { u.clamp(0.0, max_x) } else { 0.0 };
+            let v = if mask[l] { v.clamp(0.0, max_y) } else { 0.0 };
+            // Non-negative and below `w`, `h`: truncation is the floor.
+            let x0 = u as i32;
+            let y0 = v as i32;
+            fx[l] = u - x0 as f32;
+            fy[l] = v - y0 as f32;
+            let x1 = (x0 + 1).min(w as i32 - 1);
+            let y1 = (y0 + 1).min(h as i32 - 1);
+            let (r0, r1) = (y0 as usize * src_row, y1 as usize * src_row);
+            let (c0, c1) = (x0 as usize * C, x1 as usize * C);
+            offs[0][l] = r0 + c0;
+            offs[1][l] = r0 + c1;
+            offs[2][l] = r1 + c0;
+            offs[3][l] = r1 + c1;
+        }
+        // The taps' bytes, converted to f32 lane-wise below.
+        let mut px = [[[0u8; L]; 4]; C];
+        for l in 0..L {
+            for t in 0..4 {
+                let p = &src[offs[t][l]..offs[t][l] + C];
                 for c in 0..C {
-                    px[c][t][l] = f32::from(src[o + c]);
+                    px[c][t][l] = p[c];
                 }
             }
         }
@@ -833,8 +852,9 @@ fn remap_row_bilinear(src: &[u8], w: usize, h: usize, trow: &[[f32; 2]], orow: &
         for c in 0..C {
             for l in 0..L {
                 let (gx, gy) = (1.0 - fx[l], 1.0 - fy[l]);
-                let top = px[c][0][l] * gx + px[c][1][l] * fx[l];
-                let bot = px[c][2][l] * gx + px[c][3][l] * fx[l];
+                let at = |t: usize| f32::from(px[c][t][l]);
+                let top = at(0) * gx + at(1) * fx[l];
+                let bot = at(2) * gx + at(3) * fx[l];
                 val[c][l] = (top * gy + bot * fy[l] + 0.5) as i32 as u8;
             }
         }
