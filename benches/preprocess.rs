@@ -7,16 +7,16 @@
 //! gather). Both give the same bits (`tests/io_formats.rs`).
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use densa::geometry::Intrinsics;
 use densa::io::DepthMap;
 use densa::io::preprocess::{
-    Calibration, CameraModel, CropRect, RadTan, ResizeCrop, crop_depth, crop_rgb, remap_bilinear,
-    remap_bilinear_rect, remap_depth_nearest, resize_depth, resize_rgb, undistort_map,
+    CameraModel, CropRect, ResizeCrop, crop_depth, crop_rgb, remap_bilinear, remap_bilinear_rect,
+    remap_depth_nearest, resize_depth, resize_rgb, undistort_map,
 };
+use densa::io::tum::{TUM_FR1, TUM_IMAGE_SIZE};
 use image::RgbImage;
 use std::hint::black_box;
 
-const SRC: (u32, u32) = (640, 480);
+const SRC: (u32, u32) = TUM_IMAGE_SIZE;
 const RESIZE: (u32, u32) = (352, 256);
 const CROP: CropRect = CropRect {
     x0: 16,
@@ -55,16 +55,7 @@ fn frame() -> (RgbImage, DepthMap) {
 fn bench_preprocess(c: &mut Criterion) {
     let (img, depth) = frame();
     let cam = CameraModel {
-        calibration: Calibration {
-            intrinsics: Intrinsics::new(517.3, 516.5, 318.6, 255.3),
-            distortion: RadTan {
-                k1: 0.2624,
-                k2: -0.9531,
-                p1: -0.0054,
-                p2: 0.0026,
-                k3: 1.1633,
-            },
-        },
+        calibration: TUM_FR1,
         width: SRC.0,
         height: SRC.1,
     };
