@@ -809,8 +809,11 @@ impl Slam {
         let mut v = std::mem::take(&mut self.corr_scratch);
         if v.len() < len {
             if v.capacity() < len {
-                // Growing would copy the old values: start afresh.
-                return vec![0.0; len];
+                // Growing would copy the old values: start afresh, with room for the largest
+                // buffer that is kept, so that the window's growing rounds fault in each page
+                // once instead of a fresh buffer per size (untouched capacity is not resident).
+                let keep = CORR_SCRATCH_KEEP_BYTES / std::mem::size_of::<f32>();
+                v = Vec::with_capacity(len.max(keep));
             }
             v.resize(len, 0.0);
         }
