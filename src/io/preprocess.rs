@@ -477,7 +477,9 @@ impl ResizeCrop {
             .for_each(|(r, out)| {
                 let y = first_row + r;
                 let srow = &src[y * src_row..(y + 1) * src_row];
-                for ((first, weights), o) in self.x_taps.iter().zip(out.chunks_exact_mut(3)) {
+                for ((first, weights), o) in
+                    self.x_taps.iter().zip(out.chunks_exact_mut(RGB_CHANNELS))
+                {
                     let mut acc = [-0.0f32; RGB_CHANNELS];
                     for (i, &wgt) in weights.iter().enumerate() {
                         let k = clamp_tap(*first, i, self.src_w);
