@@ -775,117 +775,97 @@ pub fn remap_bilinear_rect(
 const REMAP_LANES: usize = 8;
 
 /// One output row of [`remap_bilinear_rect`]: the samples `trow` of the `w × h` RGB image
-/// `src` into `orow` (3 bytes per sample; outside samples are left as they are). Blocks of
-/// [`REMAP_LANES`] samples compute each channel lane-wise with the same operations, in the
-/// same order, as the per-sample loop of the remainder, so the bits are the same; the sum is
-/// in `[0, 255]` (a convex combination of bytes), where `(v + ½) as i32` is the saturating
-/// `as u8` of [`round_to_u8`].
+/// `src` into `orow` (3 bytes per sample; outside samples are left as they are), in blocks of
+/// [`REMAP_LANES`] ([`remap_block`]; the last, partial block is padded with NaN samples, which
+/// are outside).
 #[multiversion::multiversion(targets("x86_64+avx2+fma"))]
 fn remap_row_bilinear(src: &[u8], w: usize, h: usize, trow: &[[f32; 2]], orow: &mut [u8]) {
     const L: usize = REMAP_LANES;
     const C: usize = RGB_CHANNELS;
-    let max_x = (w - 1) as f32;
-    let max_y = (h - 1) as f32;
-    let (lim_x, lim_y) = (w as f32 - 0.5, h as f32 - 0.5);
-    let src_row = w * C;
-    let inside = |u: f32, v: f32| u >= -0.5 && v >= -0.5 && u <= lim_x && v <= lim_y;
-    // Source offsets of the four taps and the fractions of a sample (NaN clamps to index 0;
-    // it is outside, so never written).
-    let taps = |u: f32, v: f32| {
-        let u = u.clamp(0.0, max_x);
-        let v = v.clamp(0.0, max_y);
-        // Non-negative after the clamp: truncation is the floor.
-        let x0 = u as usize;
-        let y0 = v as usize;
-        let x1 = (x0 + 1).min(w - 1);
-        let y1 = (y0 + 1).min(h - 1);
-        let fx = u - x0 as f32;
-        let fy = v - y0 as f32;
-        (
-            [
-                y0 * src_row + x0 * C,
-                y0 * src_row + x1 * C,
-                y1 * src_row + x0 * C,
-                y1 * src_row + x1 * C,
-            ],
-            fx,
-            fy,
-        )
-    };
-    let mut blocks = trow.chunks_exact(L);
-    let mut out_blocks = orow.chunks_exact_mut(L * C);
-    for (tb, ob) in (&mut blocks).zip(&mut out_blocks) {
-        // Lane-wise: the inside mask, the clamped positions (0 where outside, so that NaN
-        // never reaches the conversions), their floors and fractions, the taps' offsets.
-        let mut mask = [false; L];
-        let mut fx = [0.0f32; L];
-        let mut fy = [0.0f32; L];
-        let mut offs = [[0usize; L]; 4];
-        for l in 0..L {
-            let [u, v] = tb[l];
-            mask[l] = inside(u, v);
-            let u = if mask[l] { u.clamp(0.0, max_x) } else { 0.0 };
-            let v = if mask[l] { v.clamp(0.0, max_y) } else { 0.0 };
-            // Non-negative and below `w`, `h`: truncation is the floor.
-            let x0 = u as i32;
-            let y0 = v as i32;
-            fx[l] = u - x0 as f32;
-            fy[l] = v - y0 as f32;
-            let x1 = (x0 + 1).min(w as i32 - 1);
-            let y1 = (y0 + 1).min(h as i32 - 1);
-            let (r0, r1) = (y0 as usize * src_row, y1 as usize * src_row);
-            let (c0, c1) = (x0 as usize * C, x1 as usize * C);
-            offs[0][l] = r0 + c0;
-            offs[1][l] = r0 + c1;
-            offs[2][l] = r1 + c0;
-            offs[3][l] = r1 + c1;
-        }
-        // The taps' bytes, converted to f32 lane-wise below.
-        let mut px = [[[0u8; L]; 4]; C];
-        for l in 0..L {
-            for t in 0..4 {
-                let p = &src[offs[t][l]..offs[t][l] + C];
-                for c in 0..C {
-                    px[c][t][l] = p[c];
-                }
-            }
-        }
-        let mut val = [[0u8; L]; C];
-        for c in 0..C {
-            for l in 0..L {
-                let (gx, gy) = (1.0 - fx[l], 1.0 - fy[l]);
-                let at = |t: usize| f32::from(px[c][t][l]);
-                let top = at(0) * gx + at(1) * fx[l];
-                let bot = at(2) * gx + at(3) * fx[l];
-                val[c][l] = (top * gy + bot * fy[l] + 0.5) as i32 as u8;
-            }
-        }
-        for l in 0..L {
+    let write = |(mask, val): ([bool; L], [[u8; L]; C]), ob: &mut [u8]| {
+        for (l, o) in ob.chunks_exact_mut(C).enumerate() {
             if mask[l] {
                 for c in 0..C {
-                    ob[l * C + c] = val[c][l];
+                    o[c] = val[c][l];
                 }
             }
         }
+    };
+    let (blocks, rest) = trow.as_chunks::<L>();
+    let (out_blocks, out_rest) = orow.as_chunks_mut::<{ L * C }>();
+    for (tb, ob) in blocks.iter().zip(out_blocks) {
+        write(remap_block(src, w, h, tb), ob);
     }
-    for (p, o) in blocks
-        .remainder()
-        .iter()
-        .zip(out_blocks.into_remainder().chunks_exact_mut(C))
-    {
-        let [u, v] = *p;
-        if !inside(u, v) {
-            continue;
-        }
-        let (offs, fx, fy) = taps(u, v);
-        let (gx, gy) = (1.0 - fx, 1.0 - fy);
-        for c in 0..C {
-            let at = |t: usize| f32::from(src[offs[t] + c]);
-            let top = at(0) * gx + at(1) * fx;
-            let bot = at(2) * gx + at(3) * fx;
-            o[c] = round_to_u8(top * gy + bot * fy);
+    if !rest.is_empty() {
+        let mut tb = [[f32::NAN; 2]; L];
+        tb[..rest.len()].copy_from_slice(rest);
+        write(remap_block(src, w, h, &tb), out_rest);
+    }
+}
+
+/// [`REMAP_LANES`] bilinear samples `tb` of the `w × h` RGB image `src`: which are inside,
+/// and their channel values. Each channel is computed lane-wise with the operations of a
+/// per-channel bilinear sample, in the same order, so the bits are the same; the sum is in
+/// `[0, 255]` (a convex combination of bytes), where `(v + ½) as i32` is the saturating
+/// `as u8` of [`round_to_u8`]. Inlined into each version of [`remap_row_bilinear`].
+#[inline(always)]
+fn remap_block(
+    src: &[u8],
+    w: usize,
+    h: usize,
+    tb: &[[f32; 2]; REMAP_LANES],
+) -> ([bool; REMAP_LANES], [[u8; REMAP_LANES]; RGB_CHANNELS]) {
+    const L: usize = REMAP_LANES;
+    const C: usize = RGB_CHANNELS;
+    let (max_x, max_y) = ((w - 1) as f32, (h - 1) as f32);
+    let (lim_x, lim_y) = (w as f32 - 0.5, h as f32 - 0.5);
+    let src_row = w * C;
+    // Lane-wise: the inside mask, the clamped positions (0 where outside, so that NaN never
+    // reaches the conversions), their floors and fractions, the taps' offsets.
+    let mut mask = [false; L];
+    let mut fx = [0.0f32; L];
+    let mut fy = [0.0f32; L];
+    let mut offs = [[0usize; L]; 4];
+    for l in 0..L {
+        let [u, v] = tb[l];
+        mask[l] = u >= -0.5 && v >= -0.5 && u <= lim_x && v <= lim_y;
+        let u = if mask[l] { u.clamp(0.0, max_x) } else { 0.0 };
+        let v = if mask[l] { v.clamp(0.0, max_y) } else { 0.0 };
+        // Non-negative and below `w`, `h`: truncation is the floor.
+        let x0 = u as i32;
+        let y0 = v as i32;
+        fx[l] = u - x0 as f32;
+        fy[l] = v - y0 as f32;
+        let x1 = (x0 + 1).min(w as i32 - 1);
+        let y1 = (y0 + 1).min(h as i32 - 1);
+        let (r0, r1) = (y0 as usize * src_row, y1 as usize * src_row);
+        let (c0, c1) = (x0 as usize * C, x1 as usize * C);
+        offs[0][l] = r0 + c0;
+        offs[1][l] = r0 + c1;
+        offs[2][l] = r1 + c0;
+        offs[3][l] = r1 + c1;
+    }
+    // The taps' bytes, converted to f32 lane-wise below.
+    let mut px = [[[0u8; L]; 4]; C];
+    for l in 0..L {
+        for t in 0..4 {
+            let p = &src[offs[t][l]..offs[t][l] + C];
+            for c in 0..C {
+                px[c][t][l] = p[c];
+            }
         }
     }
+    let mut val = [[0u8; L]; C];
+    for c in 0..C {
+        for l in 0..L {
+            let (gx, gy) = (1.0 - fx[l], 1.0 - fy[l]);
+            let at = |t: usize| f32::from(px[c][t][l]);
+            let top = at(0) * gx + at(1) * fx[l];
+            let bot = at(2) * gx + at(3) * fx[l];
+            val[c][l] = (top * gy + bot * fy[l] + 0.5) as i32 as u8;
+        }
+    }
+    (mask, val)
 }
 
 /// Remaps a depth map through `table` with nearest sampling; outside samples are invalid.
