@@ -1874,11 +1874,7 @@ impl Slam {
                 let part = self.operator.update(&input)?;
                 match &mut out {
                     None => out = Some(part),
-                    Some(o) => {
-                        o.delta.extend_from_slice(&part.delta);
-                        o.weight.extend_from_slice(&part.weight);
-                        o.eta.extend_from_slice(&part.eta);
-                    }
+                    Some(o) => o.append(part),
                 }
             }
             let mut out = out.unwrap_or_default();

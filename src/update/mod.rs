@@ -123,6 +123,17 @@ pub struct UpdateOutput {
     pub eta: Vec<f32>,
 }
 
+impl UpdateOutput {
+    /// Appends the edges of `next` after this output's (the outputs of consecutive edge
+    /// chunks of one batch).
+    pub fn append(&mut self, next: UpdateOutput) {
+        let UpdateOutput { delta, weight, eta } = next;
+        self.delta.extend(delta);
+        self.weight.extend(weight);
+        self.eta.extend(eta);
+    }
+}
+
 /// An update operator (weight-free or learned).
 pub trait UpdateOperator: Send {
     /// A short name (`classical`, `learned`).
