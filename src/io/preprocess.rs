@@ -778,8 +778,19 @@ const REMAP_LANES: usize = 8;
 /// `src` into `orow` (3 bytes per sample; outside samples are left as they are), in blocks of
 /// [`REMAP_LANES`] ([`remap_block`]; the last, partial block is padded with NaN samples, which
 /// are outside).
-#[multiversion::multiversion(targets("x86_64+avx2+fma"))]
 fn remap_row_bilinear(src: &[u8], w: usize, h: usize, trow: &[[f32; 2]], orow: &mut [u8]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && i32::try_from(src.len()).is_ok() {
+        // SAFETY: AVX2 is available (checked just above).
+        unsafe { remap_avx2::remap_row(src, w, h, trow, orow) };
+        return;
+    }
+    remap_row_portable(src, w, h, trow, orow);
+}
+
+/// [`remap_row_bilinear`] in [`remap_block`]s (the portable path, and the AVX2 path's
+/// oracle).
+fn remap_row_portable(src: &[u8], w: usize, h: usize, trow: &[[f32; 2]], orow: &mut [u8]) {
     const L: usize = REMAP_LANES;
     const C: usize = RGB_CHANNELS;
     let write = |(mask, val): ([bool; L], [[u8; L]; C]), ob: &mut [u8]| {
@@ -866,6 +877,159 @@ fn remap_block(
         }
     }
     (mask, val)
+}
+
+/// [`remap_row_bilinear`] with AVX2 intrinsics: each block of [`REMAP_LANES`] samples does
+/// [`remap_block`]'s lane-wise operations (the same comparisons, clamps, truncations,
+/// products and sums, in the same order, with no fused multiply-add), so the bytes are the
+/// same; the taps are read with one 32-bit gather per tap (3 bytes used). A block whose
+/// gathers would read past the end of `src` goes through [`remap_block`].
+#[cfg(target_arch = "x86_64")]
+mod remap_avx2 {
+    use super::{REMAP_LANES, RGB_CHANNELS, remap_block};
+    use std::arch::x86_64::*;
+
+    /// One output row (see [`super::remap_row_bilinear`]).
+    ///
+    /// # Safety
+    /// The CPU must support AVX2, and `src.len()` must fit in an `i32`.
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn remap_row(
+        src: &[u8],
+        w: usize,
+        h: usize,
+        trow: &[[f32; 2]],
+        orow: &mut [u8],
+    ) {
+        const L: usize = REMAP_LANES;
+        const C: usize = RGB_CHANNELS;
+        let (blocks, rest) = trow.as_chunks::<L>();
+        let (out_blocks, out_rest) = orow.as_chunks_mut::<{ L * C }>();
+        for (tb, ob) in blocks.iter().zip(out_blocks) {
+            // SAFETY: AVX2 is available (this function's contract).
+            unsafe { block(src, w, h, tb, ob) };
+        }
+        if !rest.is_empty() {
+            let mut tb = [[f32::NAN; 2]; L];
+            tb[..rest.len()].copy_from_slice(rest);
+            let mut ob = [0u8; L * C];
+            ob[..out_rest.len()].copy_from_slice(out_rest);
+            // SAFETY: as above.
+            unsafe { block(src, w, h, &tb, &mut ob) };
+            out_rest.copy_from_slice(&ob[..out_rest.len()]);
+        }
+    }
+
+    /// One block: the inside samples' bytes into `ob` (3 per sample), the others left as
+    /// they are.
+    ///
+    /// # Safety
+    /// As [`remap_row`].
+    #[target_feature(enable = "avx2")]
+    unsafe fn block(
+        src: &[u8],
+        w: usize,
+        h: usize,
+        tb: &[[f32; 2]; REMAP_LANES],
+        ob: &mut [u8; REMAP_LANES * RGB_CHANNELS],
+    ) {
+        const L: usize = REMAP_LANES;
+        const C: usize = RGB_CHANNELS;
+        let (max_x, max_y) = ((w - 1) as f32, (h - 1) as f32);
+        let (lim_x, lim_y) = (w as f32 - 0.5, h as f32 - 0.5);
+        // SAFETY: `tb` is 16 consecutive f32.
+        let (lo, hi) = unsafe {
+            let p = tb.as_ptr().cast::<f32>();
+            (_mm256_loadu_ps(p), _mm256_loadu_ps(p.add(L)))
+        };
+        // [u0 u1 u4 u5 | u2 u3 u6 u7], then the 64-bit pairs back in order.
+        let unshuffle = |x: __m256| {
+            _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(x)))
+        };
+        let u = unshuffle(_mm256_shuffle_ps::<0b10_00_10_00>(lo, hi));
+        let v = unshuffle(_mm256_shuffle_ps::<0b11_01_11_01>(lo, hi));
+        let splat = _mm256_set1_ps;
+        let inside = _mm256_and_ps(
+            _mm256_and_ps(
+                _mm256_cmp_ps::<_CMP_GE_OQ>(u, splat(-0.5)),
+                _mm256_cmp_ps::<_CMP_GE_OQ>(v, splat(-0.5)),
+            ),
+            _mm256_and_ps(
+                _mm256_cmp_ps::<_CMP_LE_OQ>(u, splat(lim_x)),
+                _mm256_cmp_ps::<_CMP_LE_OQ>(v, splat(lim_y)),
+            ),
+        );
+        let mask = _mm256_movemask_ps(inside);
+        if mask == 0 {
+            return;
+        }
+        // `f32::clamp` (below the minimum, then above the maximum), 0 where outside.
+        let clamp = |x: __m256, max: f32| {
+            let zero = _mm256_setzero_ps();
+            let x = _mm256_blendv_ps(x, zero, _mm256_cmp_ps::<_CMP_LT_OQ>(x, zero));
+            let x = _mm256_blendv_ps(x, splat(max), _mm256_cmp_ps::<_CMP_GT_OQ>(x, splat(max)));
+            _mm256_and_ps(x, inside)
+        };
+        let (u, v) = (clamp(u, max_x), clamp(v, max_y));
+        let (x0, y0) = (_mm256_cvttps_epi32(u), _mm256_cvttps_epi32(v));
+        let fx = _mm256_sub_ps(u, _mm256_cvtepi32_ps(x0));
+        let fy = _mm256_sub_ps(v, _mm256_cvtepi32_ps(y0));
+        let one = _mm256_set1_epi32(1);
+        let x1 = _mm256_min_epi32(_mm256_add_epi32(x0, one), _mm256_set1_epi32(w as i32 - 1));
+        let y1 = _mm256_min_epi32(_mm256_add_epi32(y0, one), _mm256_set1_epi32(h as i32 - 1));
+        let src_row = _mm256_set1_epi32((w * C) as i32);
+        let three = _mm256_set1_epi32(C as i32);
+        let (r0, r1) = (_mm256_mullo_epi32(y0, src_row), _mm256_mullo_epi32(y1, src_row));
+        let (c0, c1) = (_mm256_mullo_epi32(x0, three), _mm256_mullo_epi32(x1, three));
+        let offs = [
+            _mm256_add_epi32(r0, c0),
+            _mm256_add_epi32(r0, c1),
+            _mm256_add_epi32(r1, c0),
+            _mm256_add_epi32(r1, c1),
+        ];
+        // The last tap is the furthest; a 4-byte read from it must stay inside `src`.
+        let last_read = _mm256_set1_epi32(src.len() as i32 - 4);
+        if _mm256_movemask_ps(_mm256_castsi256_ps(_mm256_cmpgt_epi32(offs[3], last_read))) != 0 {
+            let (m, val) = remap_block(src, w, h, tb);
+            for (l, o) in ob.chunks_exact_mut(C).enumerate() {
+                if m[l] {
+                    for c in 0..C {
+                        o[c] = val[c][l];
+                    }
+                }
+            }
+            return;
+        }
+        // SAFETY: every offset is in `0..=src.len() - 4` (non-negative clamped positions,
+        // the furthest tap checked above).
+        let taps = offs.map(|o| unsafe { _mm256_i32gather_epi32::<1>(src.as_ptr().cast(), o) });
+        let gx = _mm256_sub_ps(splat(1.0), fx);
+        let gy = _mm256_sub_ps(splat(1.0), fy);
+        let byte = _mm256_set1_epi32(0xFF);
+        let mut packed = _mm256_setzero_si256();
+        for c in 0..C {
+            let shift = _mm256_set1_epi32(8 * c as i32);
+            let at = |t: usize| {
+                _mm256_cvtepi32_ps(_mm256_and_si256(_mm256_srlv_epi32(taps[t], shift), byte))
+            };
+            let top = _mm256_add_ps(_mm256_mul_ps(at(0), gx), _mm256_mul_ps(at(1), fx));
+            let bot = _mm256_add_ps(_mm256_mul_ps(at(2), gx), _mm256_mul_ps(at(3), fx));
+            let val = _mm256_add_ps(
+                _mm256_add_ps(_mm256_mul_ps(top, gy), _mm256_mul_ps(bot, fy)),
+                splat(0.5),
+            );
+            let val = _mm256_sllv_epi32(_mm256_cvttps_epi32(val), shift);
+            packed = _mm256_or_si256(packed, val);
+        }
+        let mut lanes = [0u32; L];
+        // SAFETY: `lanes` is 8 u32.
+        unsafe { _mm256_storeu_si256(lanes.as_mut_ptr().cast(), packed) };
+        for (l, (o, p)) in ob.chunks_exact_mut(C).zip(lanes).enumerate() {
+            if mask & (1 << l) != 0 {
+                o.copy_from_slice(&p.to_le_bytes()[..C]);
+            }
+        }
+    }
 }
 
 /// Remaps a depth map through `table` with nearest sampling; outside samples are invalid.
@@ -1030,6 +1194,34 @@ pub fn stereo_rectify(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use rand::{Rng, SeedableRng};
+
+    /// The dispatched row remap (AVX2 where the CPU has it) gives the portable blocks' bytes:
+    /// random sources and samples (NaN, borders, half pixels, outside, the last pixel, whose
+    /// 4-byte gather would overrun), row lengths with and without a partial block.
+    #[test]
+    fn dispatched_row_remap_is_bit_identical_to_the_portable_blocks() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        for (w, h, n) in [(1, 1, 5), (2, 3, 9), (37, 23, 64), (64, 48, 203)] {
+            let src: Vec<u8> = (0..w * h * RGB_CHANNELS).map(|_| rng.random()).collect();
+            let mut coord = |m: usize| match rng.random_range(0..9) {
+                0 => f32::NAN,
+                1 => -0.5,
+                2 => m as f32 - 0.5,
+                3 => (m - 1) as f32,
+                4 => rng.random_range(0..m) as f32,
+                5 => rng.random_range(0..m) as f32 + 0.5,
+                6 => rng.random_range(-2.0..m as f32 + 1.0),
+                _ => rng.random_range(-0.5..m as f32 - 0.5),
+            };
+            let row: Vec<[f32; 2]> = (0..n).map(|_| [coord(w), coord(h)]).collect();
+            let start: Vec<u8> = (0..n * RGB_CHANNELS).map(|_| rng.random()).collect();
+            let (mut got, mut want) = (start.clone(), start);
+            remap_row_bilinear(&src, w, h, &row, &mut got);
+            remap_row_portable(&src, w, h, &row, &mut want);
+            assert_eq!(got, want, "{w}x{h}, {n} samples");
+        }
+    }
 
     #[test]
     fn radtan_undistort_inverts_distort() {
