@@ -8,7 +8,7 @@ mod common;
 use densa::config::SlamConfig;
 use densa::io::Dataset;
 use densa::sim::{SimConfig, SimDataset, SimScene};
-use densa::slam::SlamMode;
+use densa::slam::{Slam, SlamMode};
 use densa::slam::output::{RunOptions, run_dataset};
 
 fn sim_run(mode: SlamMode, frames: usize) -> (densa::slam::output::RunSummary, tempfile::TempDir) {
@@ -481,6 +481,45 @@ fn rolling_shutter_rectification_beats_ignoring_it() {
 
 /// Readout of [`rolling_shutter_rectification_beats_ignoring_it`], seconds.
 const RS_TEST_READOUT_S: f64 = 0.1;
+
+/// Preparing the next frame while the current one is finished ([`Slam::track_ahead`], as
+/// `run_dataset` does) gives the same trajectory, to the bit, as tracking the frames one by
+/// one: with rolling-shutter frames, whose predicted velocity the preparation must use, and
+/// several keyframes.
+#[test]
+fn preparing_the_next_frame_ahead_gives_the_same_trajectory() {
+    let dataset = common::sim_dataset(
+        SimConfig {
+            width: 160,
+            height: 120,
+            frames: 30,
+            readout_s: RS_TEST_READOUT_S,
+            ..SimConfig::default()
+        },
+        false,
+    );
+    let mut config = common::sim_slam_config();
+    config.filter.thresh_px = 0.5;
+    let dir = tempfile::tempdir().unwrap();
+    let options = common::run_options(SlamMode::Rgbd, config.clone(), dir.path(), "cpu");
+    let (summary, ahead) = run_dataset(&dataset, &options, |_| {}).unwrap();
+    let mut slam = Slam::new(
+        config,
+        SlamMode::Rgbd,
+        dataset.intrinsics(),
+        dataset.image_size(),
+        None,
+    )
+    .unwrap();
+    for i in 0..dataset.len() {
+        slam.track(&dataset.frame(i).unwrap()).unwrap();
+    }
+    let one_by_one = slam.finish().unwrap();
+    assert!(summary.rolling_shutter_readout_s.is_some());
+    assert_eq!(summary.tracked_frames, 30);
+    assert!(summary.keyframes >= 4, "{} keyframes", summary.keyframes);
+    assert_eq!(ahead.trajectory, one_by_one.trajectory);
+}
 
 /// BA rounds that look up and evaluate their edges one edge at a time (`system.corr_chunk_bytes`
 /// below one edge's correlations) give the same trajectory, to the bit, as one chunk of all.

@@ -54,6 +54,15 @@
 //! for the fixated object, rectifying makes the ATE worse (4.0 → 18.7 mm), so only the TUM
 //! preset sets a readout.
 //!
+//! ## Preparing the next frame ahead
+//! [`Slam::track_ahead`] (what `densa run` calls) hands over the next frame too: once the
+//! current frame is tracked, the next one is rectified with its predicted angular velocity
+//! and prepared (luma, features, grid depths) as a rayon task beside the current frame's
+//! rekey, frontend and refill, which fills the workers' idle gaps between those parallel
+//! loops. The inputs it reads (the tracked poses, the velocity) are final by then, and its
+//! turn checks that the velocity is the one it was rectified with, so the trajectory is the
+//! same to the bit as calling [`Slam::track`] frame by frame (`tests/slam_e2e.rs`).
+//!
 //! ## Backends
 //! On the CPU backend every BA is [`crate::ba::solve`] (f64) and every correlation lookup
 //! [`CpuCorr::lookup_alt_into`]. With a GPU context ([`Slam::set_gpu`], chosen from
@@ -389,7 +398,9 @@ impl Default for SystemTuning {
 /// Seconds spent per stage.
 #[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
 pub struct StageSecs {
-    /// Feature extraction.
+    /// Feature extraction and rolling-shutter rectification. The next frame's first
+    /// extraction runs alongside the current frame's frontend and refill
+    /// ([`Slam::track_ahead`]), so the stages can add up to more than the wall time.
     pub features: f64,
     /// Tracking (correlation, operator and motion-only BA of every frame).
     pub tracking: f64,
@@ -531,7 +542,7 @@ pub struct Slam {
     grid_k: Intrinsics,
     gw: usize,
     gh: usize,
-    extractor: FeatureExtractor,
+    extractor: Arc<FeatureExtractor>,
     /// fnet and cnet when the learned operator runs (features then come from fnet).
     encoders: Option<(crate::net::FeatureNet, crate::net::ContextNet)>,
     operator: Box<dyn UpdateOperator>,
@@ -569,6 +580,158 @@ pub struct Slam {
     /// The last call's correlation buffer, kept for the next one when at most
     /// [`CORR_SCRATCH_KEEP_BYTES`] ([`Slam::take_corr_buffer`]).
     corr_scratch: Vec<f32>,
+    /// The next frame, rectified and prepared while the last one was finished
+    /// ([`Slam::track_ahead`]).
+    ahead: Option<Ahead>,
+}
+
+/// A frame rectified and prepared ahead of its turn ([`Slam::track_ahead`]).
+struct Ahead {
+    /// The frame's index ([`Frame::index`]).
+    index: usize,
+    /// The angular velocity it was rectified with (the prediction its turn would use).
+    omega: DVec3,
+    /// The rectified frame (`None`: not a rolling-shutter frame, used as it is).
+    rectified: Option<Frame>,
+    data: Result<FrameData, SlamError>,
+    /// Seconds it took (feature work, concurrent with the previous frame's).
+    secs: f64,
+}
+
+/// What preparing a frame ([`Prep::prepare`]) reads from the system: a snapshot, so that the
+/// next frame can be prepared while the current one is still being processed.
+#[derive(Clone)]
+struct Prep {
+    extractor: Arc<FeatureExtractor>,
+    mode: SlamMode,
+    stride: usize,
+    gw: usize,
+    gh: usize,
+    /// The last frame-to-frame motion and the time it spans, when the depth map is moved to
+    /// the image time ([`SystemTuning::depth_time_sync`]).
+    depth_sync: Option<(Se3, f64)>,
+}
+
+impl Prep {
+    /// `frame`'s luma, features (from fnet when `encoders` are given, else the weight-free
+    /// extractor), cnet context, right image and sensor depths on the grid.
+    fn prepare(
+        &self,
+        frame: &Frame,
+        mut encoders: Option<&mut (crate::net::FeatureNet, crate::net::ContextNet)>,
+    ) -> Result<FrameData, SlamError> {
+        let features_of = |encoders: &mut Option<&mut (crate::net::FeatureNet, crate::net::ContextNet)>,
+                           image: &RgbImage,
+                           luma: &Luma|
+         -> Result<FeatureMap, SlamError> {
+            match encoders {
+                Some((fnet, _)) => Ok(fnet.feature_map(image)?),
+                None => Ok(self
+                    .extractor
+                    .extract_luma(luma.width, luma.height, &luma.data)?),
+            }
+        };
+        let luma = Luma::from_rgb(&frame.image);
+        let features = features_of(&mut encoders, &frame.image, &luma)?;
+        // cnet runs on every frame: whether it becomes a keyframe is known only after
+        // tracking (DROID-SLAM runs it on admitted frames only).
+        let context = match &mut encoders {
+            Some((_, cnet)) => Some(cnet.run(&[&frame.image])?),
+            None => None,
+        };
+        let right = match (self.mode, &frame.right) {
+            (SlamMode::Stereo, Some(img)) => {
+                let l = Luma::from_rgb(img);
+                let f = features_of(&mut encoders, img, &l)?;
+                Some((l, f))
+            }
+            (SlamMode::Stereo, None) => {
+                return Err(SlamError::Input(format!(
+                    "frame {}: stereo mode needs the right image",
+                    frame.index
+                )));
+            }
+            _ => None,
+        };
+        let sensor_disp = match (self.mode, &frame.depth_m) {
+            (SlamMode::Rgbd, Some(d)) => match self.depth_to_image_time(frame) {
+                Some(image_from_depth) => {
+                    Some(self.grid_disp(&warp_depth(d, &frame.intrinsics, &image_from_depth)))
+                }
+                None => Some(self.grid_disp(d)),
+            },
+            (SlamMode::Rgbd, None) => {
+                return Err(SlamError::Input(format!(
+                    "frame {}: rgbd mode needs a depth image",
+                    frame.index
+                )));
+            }
+            _ => None,
+        };
+        Ok(FrameData {
+            tstamp_secs: frame.tstamp_secs,
+            frame_id: frame.index as u64,
+            context,
+            luma,
+            features,
+            right,
+            sensor_disp,
+        })
+    }
+
+    /// The motion from `frame`'s depth capture time to its image time under the
+    /// constant-velocity estimate, `exp(−(t_d − t)/Δt · log V)` with `V` the last
+    /// frame-to-frame motion over `Δt`; `None` when there is nothing to correct (the same
+    /// time, no velocity yet, or [`SystemTuning::depth_time_sync`] off).
+    fn depth_to_image_time(&self, frame: &Frame) -> Option<Se3> {
+        let td = frame.depth_tstamp_secs?;
+        let (velocity, dt) = self.depth_sync?;
+        let offset = td - frame.tstamp_secs;
+        if offset.abs() < DEPTH_SYNC_MIN_SECS {
+            return None;
+        }
+        let xi = velocity.log().map(|v| -v * offset / dt);
+        Some(Se3::exp(&xi))
+    }
+
+    /// Inverse depth per grid cell: the median of the cell's valid depths (0 = none; also
+    /// where fewer than half are valid or they spread over more than a tenth of the median, a
+    /// depth edge). Rows of cells in parallel.
+    fn grid_disp(&self, depth: &crate::io::DepthMap) -> Vec<f64> {
+        let s = self.stride;
+        let gw = self.gw;
+        let mut out = vec![0.0; gw * self.gh];
+        out.par_chunks_mut(gw.max(1))
+            .enumerate()
+            .for_each(|(gy, row)| {
+                let mut vals = Vec::with_capacity(s * s);
+                for (gx, o) in row.iter_mut().enumerate() {
+                    vals.clear();
+                    for y in gy * s..(gy * s + s).min(depth.height as usize) {
+                        for x in gx * s..(gx * s + s).min(depth.width as usize) {
+                            let d = depth.data[y * depth.width as usize + x];
+                            if d.is_finite() && d > 0.0 {
+                                vals.push(d);
+                            }
+                        }
+                    }
+                    // Cells that straddle a depth edge or have holes are left to the BA.
+                    if vals.len() * 2 > s * s {
+                        let (lo, hi) = vals
+                            .iter()
+                            .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| {
+                                (lo.min(v), hi.max(v))
+                            });
+                        let mid = vals.len() / 2;
+                        let med = f64::from(*vals.select_nth_unstable_by(mid, f32::total_cmp).1);
+                        if f64::from(hi) - f64::from(lo) < 0.1 * med {
+                            *o = 1.0 / med;
+                        }
+                    }
+                }
+            });
+        out
+    }
 }
 
 fn secs_since(t: Instant) -> f64 {
@@ -653,7 +816,7 @@ impl Slam {
             grid_k,
             gw,
             gh,
-            extractor,
+            extractor: Arc::new(extractor),
             rig: if mode == SlamMode::Stereo { rig } else { None },
             keyframes: Vec::new(),
             records: Vec::new(),
@@ -671,6 +834,7 @@ impl Slam {
             gpu: None,
             target_cache: target_cache::TargetCache::new(tuning.reuse_tol_cells as f32),
             corr_scratch: Vec::new(),
+            ahead: None,
             target_reuse: target_cache::ReuseCount::default(),
             track_reuse: target_cache::ReuseCount::default(),
         })
@@ -719,16 +883,6 @@ impl Slam {
         match &self.encoders {
             Some((fnet, _)) => fnet.dim(),
             None => self.extractor.config().dim,
-        }
-    }
-
-    /// Features of one image: fnet's with the learned operator, else the weight-free ones.
-    fn features_of(&mut self, image: &RgbImage, luma: &Luma) -> Result<FeatureMap, SlamError> {
-        match &mut self.encoders {
-            Some((fnet, _)) => Ok(fnet.feature_map(image)?),
-            None => Ok(self
-                .extractor
-                .extract_luma(luma.width, luma.height, &luma.data)?),
         }
     }
 
@@ -968,55 +1122,27 @@ impl Slam {
             + self.records.len() * std::mem::size_of::<FrameRecord>()
     }
 
+    /// What [`Prep::prepare`] needs, as the system is now.
+    fn prep(&self) -> Prep {
+        Prep {
+            extractor: Arc::clone(&self.extractor),
+            mode: self.mode,
+            stride: self.stride,
+            gw: self.gw,
+            gh: self.gh,
+            depth_sync: self
+                .velocity_dt_secs
+                .filter(|_| self.tuning.depth_time_sync)
+                .map(|dt| (self.velocity, dt)),
+        }
+    }
+
+    /// [`Prep::prepare`] for `frame` (timed as feature work).
     fn prepare(&mut self, frame: &Frame) -> Result<FrameData, SlamError> {
         let t = Instant::now();
-        let luma = Luma::from_rgb(&frame.image);
-        let features = self.features_of(&frame.image, &luma)?;
-        // cnet runs on every frame: whether it becomes a keyframe is known only after
-        // tracking (DROID-SLAM runs it on admitted frames only).
-        let context = match &mut self.encoders {
-            Some((_, cnet)) => Some(cnet.run(&[&frame.image])?),
-            None => None,
-        };
-        let right = match (self.mode, &frame.right) {
-            (SlamMode::Stereo, Some(img)) => {
-                let l = Luma::from_rgb(img);
-                let f = self.features_of(img, &l)?;
-                Some((l, f))
-            }
-            (SlamMode::Stereo, None) => {
-                return Err(SlamError::Input(format!(
-                    "frame {}: stereo mode needs the right image",
-                    frame.index
-                )));
-            }
-            _ => None,
-        };
-        let sensor_disp = match (self.mode, &frame.depth_m) {
-            (SlamMode::Rgbd, Some(d)) => match self.depth_to_image_time(frame) {
-                Some(image_from_depth) => {
-                    Some(self.grid_disp(&warp_depth(d, &frame.intrinsics, &image_from_depth)))
-                }
-                None => Some(self.grid_disp(d)),
-            },
-            (SlamMode::Rgbd, None) => {
-                return Err(SlamError::Input(format!(
-                    "frame {}: rgbd mode needs a depth image",
-                    frame.index
-                )));
-            }
-            _ => None,
-        };
+        let data = self.prep().prepare(frame, self.encoders.as_mut());
         self.stages.features += secs_since(t);
-        Ok(FrameData {
-            tstamp_secs: frame.tstamp_secs,
-            frame_id: frame.index as u64,
-            context,
-            luma,
-            features,
-            right,
-            sensor_disp,
-        })
+        data
     }
 
     /// `frame`'s image at grid resolution, the colours of a keyframe's points (timed as
@@ -1026,21 +1152,6 @@ impl Slam {
         let color = image::imageops::thumbnail(&frame.image, self.gw as u32, self.gh as u32);
         self.stages.features += secs_since(t);
         color
-    }
-
-    /// The motion from `frame`'s depth capture time to its image time under the current
-    /// constant-velocity estimate, `exp(−(t_d − t)/Δt · log V)` with `V` the last
-    /// frame-to-frame motion over `Δt`; `None` when there is nothing to correct (the same
-    /// time, no velocity yet, or [`SystemTuning::depth_time_sync`] off).
-    fn depth_to_image_time(&self, frame: &Frame) -> Option<Se3> {
-        let td = frame.depth_tstamp_secs?;
-        let dt = self.velocity_dt_secs?;
-        let offset = td - frame.tstamp_secs;
-        if !self.tuning.depth_time_sync || offset.abs() < DEPTH_SYNC_MIN_SECS {
-            return None;
-        }
-        let xi = self.velocity.log().map(|v| -v * offset / dt);
-        Some(Se3::exp(&xi))
     }
 
     /// The angular velocity (camera frame, rad/s) over the last `span` tracked frames (fewer
@@ -1061,6 +1172,11 @@ impl Slam {
     fn predicted_omega(&self) -> DVec3 {
         self.recent_omega(self.tuning.rolling_shutter_span)
             .unwrap_or(DVec3::ZERO)
+    }
+
+    /// `frame`'s rolling-shutter timing when it is rectified ([`SystemTuning::rolling_shutter`]).
+    fn rolling_timing(&self, frame: &Frame) -> Option<RowTiming> {
+        frame.rolling_shutter.filter(|_| self.tuning.rolling_shutter)
     }
 
     /// `frame` rectified for a rolling shutter with `omega` (timed as feature work).
@@ -1118,61 +1234,49 @@ impl Slam {
         Ok(disp)
     }
 
-    /// Inverse depth per grid cell: the median of the cell's valid depths (0 = none). Rows of
-    /// cells in parallel.
+    /// Inverse depth per grid cell ([`Prep::grid_disp`]).
     fn grid_disp(&self, depth: &crate::io::DepthMap) -> Vec<f64> {
-        let s = self.stride;
-        let gw = self.gw;
-        let mut out = vec![0.0; gw * self.gh];
-        out.par_chunks_mut(gw.max(1))
-            .enumerate()
-            .for_each(|(gy, row)| {
-                let mut vals = Vec::with_capacity(s * s);
-                for (gx, o) in row.iter_mut().enumerate() {
-                    vals.clear();
-                    for y in gy * s..(gy * s + s).min(depth.height as usize) {
-                        for x in gx * s..(gx * s + s).min(depth.width as usize) {
-                            let d = depth.data[y * depth.width as usize + x];
-                            if d.is_finite() && d > 0.0 {
-                                vals.push(d);
-                            }
-                        }
-                    }
-                    // Cells that straddle a depth edge or have holes are left to the BA.
-                    if vals.len() * 2 > s * s {
-                        let (lo, hi) = vals
-                            .iter()
-                            .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), &v| {
-                                (lo.min(v), hi.max(v))
-                            });
-                        let mid = vals.len() / 2;
-                        let med = f64::from(*vals.select_nth_unstable_by(mid, f32::total_cmp).1);
-                        if f64::from(hi) - f64::from(lo) < 0.1 * med {
-                            *o = 1.0 / med;
-                        }
-                    }
-                }
-            });
-        out
+        self.prep().grid_disp(depth)
     }
 
     /// Processes one input frame.
     pub fn track(&mut self, frame: &Frame) -> Result<(), SlamError> {
+        self.track_ahead(frame, None)
+    }
+
+    /// Processes one input frame, as [`Self::track`]; `next`, the frame that follows, is
+    /// rectified with its predicted angular velocity and prepared (features, grid depths)
+    /// while this frame's keyframe, frontend and refill work runs, on the other workers as
+    /// they fall idle. Its inputs (the tracked poses and the velocity) are final once this
+    /// frame is tracked, so the results are the same as without it; `next`'s own call uses
+    /// them (the weight-free operator only: fnet and cnet run in turn).
+    pub fn track_ahead(&mut self, frame: &Frame, next: Option<&Frame>) -> Result<(), SlamError> {
         if self.stopped.is_some() {
             return Ok(());
         }
         let source_frame = frame;
-        let rectified;
         let first_omega = self.predicted_omega();
-        let frame = match frame.rolling_shutter {
-            Some(timing) if self.tuning.rolling_shutter => {
-                self.rectified_readout_s = Some(timing.secs_per_row * f64::from(frame.size().1));
-                rectified = self.rectify(frame, first_omega);
-                &rectified
+        let rolling = self.rolling_timing(frame);
+        if let Some(timing) = rolling {
+            self.rectified_readout_s = Some(timing.secs_per_row * f64::from(frame.size().1));
+        }
+        let ahead = self
+            .ahead
+            .take()
+            .filter(|a| a.index == frame.index && a.omega == first_omega);
+        let rectified;
+        let mut data;
+        match ahead {
+            Some(a) => {
+                rectified = a.rectified;
+                data = a.data?;
             }
-            _ => frame,
-        };
-        let mut data = self.prepare(frame)?;
+            None => {
+                rectified = rolling.map(|_| self.rectify(frame, first_omega));
+                data = self.prepare(rectified.as_ref().unwrap_or(frame))?;
+            }
+        }
+        let frame = rectified.as_ref().unwrap_or(frame);
         if self.keyframes.is_empty() {
             if self.mode == SlamMode::Prior {
                 data.sensor_disp = Some(self.prior_disp(frame, None)?);
@@ -1240,6 +1344,49 @@ impl Slam {
         while self.recent_poses.len() > self.tuning.rolling_shutter_span.max(1) + 1 {
             self.recent_poses.pop_front();
         }
+        // From here on nothing the next frame's preparation reads changes.
+        let job = next
+            .filter(|_| self.encoders.is_none())
+            .map(|n| (n, self.prep(), self.predicted_omega(), self.rolling_timing(n)));
+        let (done, ahead) = rayon::join(
+            || self.finish_frame(source_frame, frame, data, first_omega, pose, lost, flow, r),
+            || {
+                job.map(|(n, prep, omega, rolling)| {
+                    let t = Instant::now();
+                    let rectified = rolling.map(|_| rolling_shutter::rectify_frame(n, omega));
+                    let data = prep.prepare(rectified.as_ref().unwrap_or(n), None);
+                    Ahead {
+                        index: n.index,
+                        omega,
+                        rectified,
+                        data,
+                        secs: secs_since(t),
+                    }
+                })
+            },
+        );
+        if let Some(a) = &ahead {
+            self.stages.features += a.secs;
+        }
+        self.ahead = ahead;
+        done
+    }
+
+    /// The rest of [`Self::track_ahead`] once `frame` is tracked (`pose`, `lost`, the mean
+    /// `flow` against keyframe `r`): the rolling-shutter rekey, then a new keyframe and the
+    /// frontend, or the frame's record and its place in the refill queue.
+    #[allow(clippy::too_many_arguments)]
+    fn finish_frame(
+        &mut self,
+        source_frame: &Frame,
+        frame: &Frame,
+        mut data: FrameData,
+        first_omega: DVec3,
+        pose: Se3,
+        lost: bool,
+        flow: f64,
+        r: usize,
+    ) -> Result<(), SlamError> {
         let ref_pose = self.keyframes[r].cam_from_world;
         let is_keyframe = !lost && flow > self.config.filter.thresh_px;
         let rekey;

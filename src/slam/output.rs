@@ -8,7 +8,7 @@
 use super::{Slam, SlamError, SlamMode, SlamResult, StageSecs};
 use crate::config::SlamConfig;
 use crate::eval::{Alignment, EvalOptions, evaluate};
-use crate::io::Dataset;
+use crate::io::{Dataset, Frame};
 use std::path::Path;
 use std::time::Instant;
 
@@ -230,25 +230,46 @@ pub fn run_dataset(
     // workers directly, instead of each waking the pool from outside and sleeping until it
     // is done (tens of thousands of such hand-offs per run).
     let (input_s, result) = rayon::scope(|_| {
-        let input_s = crate::io::for_each_prefetched(dataset, |i, frame| {
-            let frame = match frame {
-                Ok(f) => f,
-                Err(e) => {
-                    stop_reason = Some(format!("frame {i}: {e}"));
-                    return false;
-                }
-            };
-            if let Err(e) = slam.track(&frame) {
-                stop_reason = Some(format!("frame {i}: {e}"));
+        // A frame is tracked once the next one has arrived, which is prepared meanwhile
+        // (`Slam::track_ahead`); the last one with none.
+        let mut step = |slam: &mut Slam,
+                        (i, frame): (usize, Frame),
+                        next: Option<&Frame>,
+                        stop_reason: &mut Option<String>| {
+            if let Err(e) = slam.track_ahead(&frame, next) {
+                *stop_reason = Some(format!("frame {i}: {e}"));
                 return false;
             }
             if let Some(reason) = slam.stopped() {
-                stop_reason = Some(reason.to_string());
+                *stop_reason = Some(reason.to_string());
                 return false;
             }
             progress(i);
             true
+        };
+        let mut held: Option<(usize, Frame)> = None;
+        let input_s = crate::io::for_each_prefetched(dataset, |i, frame| match frame {
+            Ok(frame) => match held.replace((i, frame)) {
+                Some(prev) => step(
+                    &mut slam,
+                    prev,
+                    held.as_ref().map(|(_, f)| f),
+                    &mut stop_reason,
+                ),
+                None => true,
+            },
+            Err(e) => {
+                // The frames before the failed one are still tracked.
+                if let Some(prev) = held.take() {
+                    step(&mut slam, prev, None, &mut stop_reason);
+                }
+                stop_reason.get_or_insert_with(|| format!("frame {i}: {e}"));
+                false
+            }
         });
+        if let Some(prev) = held.take().filter(|_| stop_reason.is_none()) {
+            step(&mut slam, prev, None, &mut stop_reason);
+        }
         (input_s, slam.finish())
     });
     let result = result?;
