@@ -54,7 +54,15 @@ pub fn rectify_map(
     src_px
         .par_chunks_mut(w.max(1))
         .enumerate()
-        .for_each(|(y, row)| map_row(k, timing, omega_cam, y as f64, max, row));
+        .for_each(|(y, row)| {
+            #[cfg(target_arch = "x86_64")]
+            if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: AVX2 is available (checked just above).
+                unsafe { map_avx2::map_row(k, timing, omega_cam, y as f64, max, row) };
+                return;
+            }
+            map_row(k, timing, omega_cam, y as f64, max, row);
+        });
     RemapTable {
         width,
         height,
@@ -121,6 +129,99 @@ fn map_row(
                 (px[l] as f32).clamp(0.0, max[0]),
                 (py[l] as f32).clamp(0.0, max[1]),
             ];
+        }
+    }
+}
+
+/// [`map_row`] with AVX2 intrinsics, four pixels per register: the same f64 operations in
+/// the same order (separate multiplies and adds, no fused multiply-add; correctly rounded
+/// divisions; `as f32` is the round-to-nearest conversion), so the bits are the same
+/// (tested against the per-pixel loop).
+#[cfg(target_arch = "x86_64")]
+mod map_avx2 {
+    use super::{FIXED_POINT_ITERS, Intrinsics, RowTiming};
+    use glam::DVec3;
+    use std::arch::x86_64::*;
+
+    /// Pixels per register.
+    const LANES: usize = 4;
+    /// Registers per block.
+    const GROUPS: usize = 4;
+
+    /// One row (see [`super::map_row`]).
+    ///
+    /// # Safety
+    /// The CPU must support AVX2.
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn map_row(
+        k: &Intrinsics,
+        timing: &RowTiming,
+        omega: DVec3,
+        y: f64,
+        max: [f32; 2],
+        row: &mut [[f32; 2]],
+    ) {
+        let splat = _mm256_set1_pd;
+        let (fx, fy, cx0, cy0) = (splat(k.fx), splat(k.fy), splat(k.cx), splat(k.cy));
+        let (wx, wy, wz) = (splat(omega.x), splat(omega.y), splat(omega.z));
+        let (one, half) = (splat(1.0), splat(0.5));
+        let (mid, spr) = (splat(timing.mid_row), splat(timing.secs_per_row));
+        let ry_s = (y - k.cy) / k.fy;
+        let ry = splat(ry_s);
+        let zero = _mm256_setzero_pd();
+        let clamp = |x: __m128, max: f32| {
+            let z = _mm_setzero_ps();
+            let x = _mm_blendv_ps(x, z, _mm_cmplt_ps(x, z));
+            _mm_blendv_ps(x, _mm_set1_ps(max), _mm_cmpgt_ps(x, _mm_set1_ps(max)))
+        };
+        let (mul, sub, add) = (_mm256_mul_pd, _mm256_sub_pd, _mm256_add_pd);
+        // GROUPS registers side by side: the fixed-point rounds are a chain of dependent
+        // operations, whose latency the independent groups hide.
+        for (block, out) in row.chunks_mut(LANES * GROUPS).enumerate() {
+            let x0 = (block * LANES * GROUPS) as f64;
+            let xs: [__m256d; GROUPS] = std::array::from_fn(|g| {
+                let first = x0 + (g * LANES) as f64;
+                add(splat(first), _mm256_set_pd(3.0, 2.0, 1.0, 0.0))
+            });
+            let rx = xs.map(|x| _mm256_div_pd(sub(x, cx0), fx));
+            let a0 = [sub(mul(wy, one), mul(ry, wz)); GROUPS];
+            let a1 = rx.map(|rx| sub(mul(wz, rx), mul(one, wx)));
+            let a2 = rx.map(|rx| sub(mul(wx, ry), mul(rx, wy)));
+            let b0: [__m256d; GROUPS] =
+                std::array::from_fn(|g| mul(half, sub(mul(wy, a2[g]), mul(a1[g], wz))));
+            let b1: [__m256d; GROUPS] =
+                std::array::from_fn(|g| mul(half, sub(mul(wz, a0[g]), mul(a2[g], wx))));
+            let b2: [__m256d; GROUPS] =
+                std::array::from_fn(|g| mul(half, sub(mul(wx, a1[g]), mul(a0[g], wy))));
+            let (mut px, mut py) = (xs, [splat(y); GROUPS]);
+            let mut live = [_mm256_castsi256_pd(_mm256_set1_epi64x(-1)); GROUPS];
+            for _ in 0..FIXED_POINT_ITERS {
+                for g in 0..GROUPS {
+                    let d = mul(sub(py[g], mid), spr);
+                    let cx = add(rx[g], mul(d, add(a0[g], mul(d, b0[g]))));
+                    let cy = add(ry, mul(d, add(a1[g], mul(d, b1[g]))));
+                    let cz = add(one, mul(d, add(a2[g], mul(d, b2[g]))));
+                    // `!(cz <= 0)`: a NaN goes on, as in the per-pixel loop.
+                    live[g] = _mm256_and_pd(live[g], _mm256_cmp_pd::<_CMP_NLE_UQ>(cz, zero));
+                    let u = add(_mm256_div_pd(mul(fx, cx), cz), cx0);
+                    let v = add(_mm256_div_pd(mul(fy, cy), cz), cy0);
+                    px[g] = _mm256_blendv_pd(px[g], u, live[g]);
+                    py[g] = _mm256_blendv_pd(py[g], v, live[g]);
+                }
+            }
+            let (mut us, mut vs) = ([0.0f32; LANES * GROUPS], [0.0f32; LANES * GROUPS]);
+            for g in 0..GROUPS {
+                let u = clamp(_mm256_cvtpd_ps(px[g]), max[0]);
+                let v = clamp(_mm256_cvtpd_ps(py[g]), max[1]);
+                // SAFETY: four f32 each, inside the arrays.
+                unsafe {
+                    _mm_storeu_ps(us.as_mut_ptr().add(g * LANES), u);
+                    _mm_storeu_ps(vs.as_mut_ptr().add(g * LANES), v);
+                }
+            }
+            for (l, o) in out.iter_mut().enumerate() {
+                *o = [us[l], vs[l]];
+            }
         }
     }
 }
