@@ -326,6 +326,16 @@ mod tests {
                     "pixel {i}: {got:?} vs {want:?} (omega {omega})"
                 );
             }
+            // The portable rows too (the map above takes the AVX2 ones where the CPU has them).
+            let max = [156.0f32, 119.0f32];
+            for (y, want_row) in want.chunks(157).enumerate() {
+                let mut row = vec![[0.0f32; 2]; 157];
+                map_row(&K, &timing, omega, y as f64, max, &mut row);
+                let bits = |r: &[[f32; 2]]| -> Vec<[u32; 2]> {
+                    r.iter().map(|p| [p[0].to_bits(), p[1].to_bits()]).collect()
+                };
+                assert_eq!(bits(&row), bits(want_row), "portable row {y} (omega {omega})");
+            }
         }
     }
 
