@@ -492,18 +492,26 @@ impl ResizeCrop {
                 }
             });
         let mut out = vec![0u8; oh as usize * row_len];
+        // Vertical pass, a tap at a time over the whole row (each byte's sum still takes its
+        // taps in order, so the bits are the same; the row vectorises).
         out.par_chunks_mut(row_len.max(1))
             .zip(self.y_taps.par_iter())
-            .for_each(|(orow, (first, weights))| {
-                for (i, o) in orow.iter_mut().enumerate() {
-                    let mut acc = -0.0f32;
+            .for_each_init(
+                || vec![0.0f32; row_len],
+                |acc, (orow, (first, weights))| {
+                    acc.fill(-0.0);
                     for (t, &wgt) in weights.iter().enumerate() {
                         let k = clamp_tap(*first, t, self.src_h) - first_row;
-                        acc += wgt * tmp[k * row_len + i];
+                        let trow = &tmp[k * row_len..(k + 1) * row_len];
+                        for (a, &v) in acc.iter_mut().zip(trow) {
+                            *a += wgt * v;
+                        }
                     }
-                    *o = round_to_u8(acc);
-                }
-            });
+                    for (o, &a) in orow.iter_mut().zip(acc.iter()) {
+                        *o = round_to_u8(a);
+                    }
+                },
+            );
         RgbImage::from_raw(ow, oh, out).unwrap_or_else(|| RgbImage::new(ow, oh))
     }
 
