@@ -81,8 +81,8 @@ pub const MAP_LANES: usize = 8;
 /// `c = r + δ(p_v) (a + δ(p_v) b)` and `p = (f_x c_x / c_z + c_x0, f_y c_y / c_z + c_y0)`,
 /// stopping (keeping `p`) once `c_z ≤ 0`; the result is clamped to `[0, max]`. The
 /// expressions are glam's `cross` and vector operations written out per component, in the
-/// same order, so the bits are those of the per-pixel loop.
-#[multiversion::multiversion(targets("x86_64+avx2+fma"))]
+/// same order, so the bits are those of the per-pixel loop. The portable path
+/// ([`map_avx2::map_row`] where the CPU has AVX2).
 fn map_row(
     k: &Intrinsics,
     timing: &RowTiming,
