@@ -8,8 +8,8 @@ mod common;
 use densa::config::SlamConfig;
 use densa::io::Dataset;
 use densa::sim::{SimConfig, SimDataset, SimScene};
-use densa::slam::{Slam, SlamMode};
 use densa::slam::output::{RunOptions, run_dataset};
+use densa::slam::{Slam, SlamMode};
 
 fn sim_run(mode: SlamMode, frames: usize) -> (densa::slam::output::RunSummary, tempfile::TempDir) {
     sim_run_with(mode, frames, |_| {})
@@ -447,16 +447,7 @@ fn a_failure_midway_leaves_a_partial_trajectory() {
 #[test]
 fn rolling_shutter_rectification_beats_ignoring_it() {
     let run = |rectify: bool| {
-        let dataset = common::sim_dataset(
-            SimConfig {
-                width: 160,
-                height: 120,
-                frames: 40,
-                readout_s: RS_TEST_READOUT_S,
-                ..SimConfig::default()
-            },
-            false,
-        );
+        let dataset = rolling_shutter_sim(40);
         let mut config = common::sim_slam_config();
         config.system.rolling_shutter = rectify;
         let dir = tempfile::tempdir().unwrap();
@@ -482,22 +473,28 @@ fn rolling_shutter_rectification_beats_ignoring_it() {
 /// Readout of [`rolling_shutter_rectification_beats_ignoring_it`], seconds.
 const RS_TEST_READOUT_S: f64 = 0.1;
 
+/// The 160x120 hand-held sim sequence of `frames` frames with a rolling shutter of
+/// [`RS_TEST_READOUT_S`] (monocular images and depth).
+fn rolling_shutter_sim(frames: usize) -> SimDataset {
+    common::sim_dataset(
+        SimConfig {
+            width: 160,
+            height: 120,
+            frames,
+            readout_s: RS_TEST_READOUT_S,
+            ..SimConfig::default()
+        },
+        false,
+    )
+}
+
 /// Preparing the next frame while the current one is finished ([`Slam::track_ahead`], as
 /// `run_dataset` does) gives the same trajectory, to the bit, as tracking the frames one by
 /// one: with rolling-shutter frames, whose predicted velocity the preparation must use, and
 /// several keyframes.
 #[test]
 fn preparing_the_next_frame_ahead_gives_the_same_trajectory() {
-    let dataset = common::sim_dataset(
-        SimConfig {
-            width: 160,
-            height: 120,
-            frames: 30,
-            readout_s: RS_TEST_READOUT_S,
-            ..SimConfig::default()
-        },
-        false,
-    );
+    let dataset = rolling_shutter_sim(30);
     let mut config = common::sim_slam_config();
     config.filter.thresh_px = 0.5;
     let dir = tempfile::tempdir().unwrap();

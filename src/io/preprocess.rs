@@ -799,26 +799,45 @@ fn remap_row_bilinear(src: &[u8], w: usize, h: usize, trow: &[[f32; 2]], orow: &
 /// [`remap_row_bilinear`] in [`remap_block`]s (the portable path, and the AVX2 path's
 /// oracle).
 fn remap_row_portable(src: &[u8], w: usize, h: usize, trow: &[[f32; 2]], orow: &mut [u8]) {
-    const L: usize = REMAP_LANES;
-    const C: usize = RGB_CHANNELS;
-    let write = |(mask, val): ([bool; L], [[u8; L]; C]), ob: &mut [u8]| {
-        for (l, o) in ob.chunks_exact_mut(C).enumerate() {
-            if mask[l] {
-                for c in 0..C {
-                    o[c] = val[c][l];
-                }
-            }
-        }
-    };
-    let (blocks, rest) = trow.as_chunks::<L>();
-    let (out_blocks, out_rest) = orow.as_chunks_mut::<{ L * C }>();
+    for_each_remap_block(trow, orow, |tb, ob| {
+        write_remap_block(remap_block(src, w, h, tb), ob);
+    });
+}
+
+/// Calls `block` with each block of [`REMAP_LANES`] samples of `trow` and its output bytes in
+/// `orow` (3 per sample); the last, partial block is padded with NaN samples (outside) and
+/// gets only the row's remaining bytes.
+#[inline(always)]
+fn for_each_remap_block(
+    trow: &[[f32; 2]],
+    orow: &mut [u8],
+    mut block: impl FnMut(&[[f32; 2]; REMAP_LANES], &mut [u8]),
+) {
+    let (blocks, rest) = trow.as_chunks::<REMAP_LANES>();
+    let (out_blocks, out_rest) = orow.as_chunks_mut::<{ REMAP_LANES * RGB_CHANNELS }>();
     for (tb, ob) in blocks.iter().zip(out_blocks) {
-        write(remap_block(src, w, h, tb), ob);
+        block(tb, ob);
     }
     if !rest.is_empty() {
-        let mut tb = [[f32::NAN; 2]; L];
+        let mut tb = [[f32::NAN; 2]; REMAP_LANES];
         tb[..rest.len()].copy_from_slice(rest);
-        write(remap_block(src, w, h, &tb), out_rest);
+        block(&tb, out_rest);
+    }
+}
+
+/// Writes a [`remap_block`]'s inside samples into `ob` (3 bytes each; the others are left as
+/// they are, and lanes beyond `ob` are padding).
+#[inline(always)]
+fn write_remap_block(
+    (mask, val): ([bool; REMAP_LANES], [[u8; REMAP_LANES]; RGB_CHANNELS]),
+    ob: &mut [u8],
+) {
+    for (l, o) in ob.chunks_exact_mut(RGB_CHANNELS).enumerate() {
+        if mask[l] {
+            for (c, v) in o.iter_mut().enumerate() {
+                *v = val[c][l];
+            }
+        }
     }
 }
 
@@ -826,7 +845,7 @@ fn remap_row_portable(src: &[u8], w: usize, h: usize, trow: &[[f32; 2]], orow: &
 /// and their channel values. Each channel is computed lane-wise with the operations of a
 /// per-channel bilinear sample, in the same order, so the bits are the same; the sum is in
 /// `[0, 255]` (a convex combination of bytes), where `(v + ½) as i32` is the saturating
-/// `as u8` of [`round_to_u8`]. Inlined into each version of [`remap_row_bilinear`].
+/// `as u8` of [`round_to_u8`].
 #[inline(always)]
 fn remap_block(
     src: &[u8],
@@ -894,7 +913,7 @@ fn remap_block(
 /// gathers would read past the end of `src` goes through [`remap_block`].
 #[cfg(target_arch = "x86_64")]
 mod remap_avx2 {
-    use super::{REMAP_LANES, RGB_CHANNELS, remap_block};
+    use super::{REMAP_LANES, RGB_CHANNELS, for_each_remap_block, remap_block, write_remap_block};
     use std::arch::x86_64::*;
 
     /// One output row (see [`super::remap_row_bilinear`]).
@@ -909,38 +928,19 @@ mod remap_avx2 {
         trow: &[[f32; 2]],
         orow: &mut [u8],
     ) {
-        const L: usize = REMAP_LANES;
-        const C: usize = RGB_CHANNELS;
-        let (blocks, rest) = trow.as_chunks::<L>();
-        let (out_blocks, out_rest) = orow.as_chunks_mut::<{ L * C }>();
-        for (tb, ob) in blocks.iter().zip(out_blocks) {
+        for_each_remap_block(trow, orow, |tb, ob| {
             // SAFETY: AVX2 is available (this function's contract).
             unsafe { block(src, w, h, tb, ob) };
-        }
-        if !rest.is_empty() {
-            let mut tb = [[f32::NAN; 2]; L];
-            tb[..rest.len()].copy_from_slice(rest);
-            let mut ob = [0u8; L * C];
-            ob[..out_rest.len()].copy_from_slice(out_rest);
-            // SAFETY: as above.
-            unsafe { block(src, w, h, &tb, &mut ob) };
-            out_rest.copy_from_slice(&ob[..out_rest.len()]);
-        }
+        });
     }
 
     /// One block: the inside samples' bytes into `ob` (3 per sample), the others left as
-    /// they are.
+    /// they are ([`write_remap_block`]).
     ///
     /// # Safety
     /// As [`remap_row`].
     #[target_feature(enable = "avx2")]
-    unsafe fn block(
-        src: &[u8],
-        w: usize,
-        h: usize,
-        tb: &[[f32; 2]; REMAP_LANES],
-        ob: &mut [u8; REMAP_LANES * RGB_CHANNELS],
-    ) {
+    unsafe fn block(src: &[u8], w: usize, h: usize, tb: &[[f32; 2]; REMAP_LANES], ob: &mut [u8]) {
         const L: usize = REMAP_LANES;
         const C: usize = RGB_CHANNELS;
         let (max_x, max_y) = ((w - 1) as f32, (h - 1) as f32);
@@ -987,7 +987,10 @@ mod remap_avx2 {
         let y1 = _mm256_min_epi32(_mm256_add_epi32(y0, one), _mm256_set1_epi32(h as i32 - 1));
         let src_row = _mm256_set1_epi32((w * C) as i32);
         let three = _mm256_set1_epi32(C as i32);
-        let (r0, r1) = (_mm256_mullo_epi32(y0, src_row), _mm256_mullo_epi32(y1, src_row));
+        let (r0, r1) = (
+            _mm256_mullo_epi32(y0, src_row),
+            _mm256_mullo_epi32(y1, src_row),
+        );
         let (c0, c1) = (_mm256_mullo_epi32(x0, three), _mm256_mullo_epi32(x1, three));
         let offs = [
             _mm256_add_epi32(r0, c0),
@@ -998,14 +1001,7 @@ mod remap_avx2 {
         // The last tap is the furthest; a 4-byte read from it must stay inside `src`.
         let last_read = _mm256_set1_epi32(src.len() as i32 - 4);
         if _mm256_movemask_ps(_mm256_castsi256_ps(_mm256_cmpgt_epi32(offs[3], last_read))) != 0 {
-            let (m, val) = remap_block(src, w, h, tb);
-            for (l, o) in ob.chunks_exact_mut(C).enumerate() {
-                if m[l] {
-                    for c in 0..C {
-                        o[c] = val[c][l];
-                    }
-                }
-            }
+            write_remap_block(remap_block(src, w, h, tb), ob);
             return;
         }
         // SAFETY: every offset is in `0..=src.len() - 4` (non-negative clamped positions,

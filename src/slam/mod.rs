@@ -544,7 +544,7 @@ pub struct Slam {
     gh: usize,
     extractor: Arc<FeatureExtractor>,
     /// fnet and cnet when the learned operator runs (features then come from fnet).
-    encoders: Option<(crate::net::FeatureNet, crate::net::ContextNet)>,
+    encoders: Option<Encoders>,
     operator: Box<dyn UpdateOperator>,
     corr: CpuCorr,
     corr_config: CorrConfig,
@@ -591,12 +591,15 @@ struct Ahead {
     index: usize,
     /// The angular velocity it was rectified with (the prediction its turn would use).
     omega: DVec3,
-    /// The rectified frame (`None`: not a rolling-shutter frame, used as it is).
-    rectified: Option<Frame>,
-    data: Result<FrameData, SlamError>,
+    /// The rectified frame (`None`: not a rolling-shutter frame, used as it is) and its
+    /// data ([`Prep::rectify_and_prepare`]).
+    prepared: Result<(Option<Frame>, FrameData), SlamError>,
     /// Seconds it took (feature work, concurrent with the previous frame's).
     secs: f64,
 }
+
+/// The learned operator's feature and context networks.
+type Encoders = (crate::net::FeatureNet, crate::net::ContextNet);
 
 /// What preparing a frame ([`Prep::prepare`]) reads from the system: a snapshot, so that the
 /// next frame can be prepared while the current one is still being processed.
@@ -613,26 +616,43 @@ struct Prep {
 }
 
 impl Prep {
+    /// `frame` rectified for a rolling shutter with `omega` when one is given (else used as
+    /// it is: `None` comes back for the frame), and [`Self::prepare`]'s data for it.
+    fn rectify_and_prepare(
+        &self,
+        frame: &Frame,
+        omega: Option<DVec3>,
+        encoders: Option<&mut Encoders>,
+    ) -> Result<(Option<Frame>, FrameData), SlamError> {
+        let rectified = omega.map(|w| rolling_shutter::rectify_frame(frame, w));
+        let data = self.prepare(rectified.as_ref().unwrap_or(frame), encoders)?;
+        Ok((rectified, data))
+    }
+
+    /// Features of one image: fnet's with the learned operator, else the weight-free ones.
+    fn features_of(
+        &self,
+        encoders: &mut Option<&mut Encoders>,
+        image: &RgbImage,
+        luma: &Luma,
+    ) -> Result<FeatureMap, SlamError> {
+        match encoders {
+            Some((fnet, _)) => Ok(fnet.feature_map(image)?),
+            None => Ok(self
+                .extractor
+                .extract_luma(luma.width, luma.height, &luma.data)?),
+        }
+    }
+
     /// `frame`'s luma, features (from fnet when `encoders` are given, else the weight-free
     /// extractor), cnet context, right image and sensor depths on the grid.
     fn prepare(
         &self,
         frame: &Frame,
-        mut encoders: Option<&mut (crate::net::FeatureNet, crate::net::ContextNet)>,
+        mut encoders: Option<&mut Encoders>,
     ) -> Result<FrameData, SlamError> {
-        let features_of = |encoders: &mut Option<&mut (crate::net::FeatureNet, crate::net::ContextNet)>,
-                           image: &RgbImage,
-                           luma: &Luma|
-         -> Result<FeatureMap, SlamError> {
-            match encoders {
-                Some((fnet, _)) => Ok(fnet.feature_map(image)?),
-                None => Ok(self
-                    .extractor
-                    .extract_luma(luma.width, luma.height, &luma.data)?),
-            }
-        };
         let luma = Luma::from_rgb(&frame.image);
-        let features = features_of(&mut encoders, &frame.image, &luma)?;
+        let features = self.features_of(&mut encoders, &frame.image, &luma)?;
         // cnet runs on every frame: whether it becomes a keyframe is known only after
         // tracking (DROID-SLAM runs it on admitted frames only).
         let context = match &mut encoders {
@@ -642,7 +662,7 @@ impl Prep {
         let right = match (self.mode, &frame.right) {
             (SlamMode::Stereo, Some(img)) => {
                 let l = Luma::from_rgb(img);
-                let f = features_of(&mut encoders, img, &l)?;
+                let f = self.features_of(&mut encoders, img, &l)?;
                 Some((l, f))
             }
             (SlamMode::Stereo, None) => {
@@ -846,13 +866,7 @@ impl Slam {
         config: &SlamConfig,
         tuning: SystemTuning,
         stride: usize,
-    ) -> Result<
-        (
-            Box<dyn UpdateOperator>,
-            Option<(crate::net::FeatureNet, crate::net::ContextNet)>,
-        ),
-        SlamError,
-    > {
+    ) -> Result<(Box<dyn UpdateOperator>, Option<Encoders>), SlamError> {
         let settings = &config.update;
         match settings.operator {
             crate::update::OperatorKind::Classical => {
@@ -1137,12 +1151,18 @@ impl Slam {
         }
     }
 
-    /// [`Prep::prepare`] for `frame` (timed as feature work).
-    fn prepare(&mut self, frame: &Frame) -> Result<FrameData, SlamError> {
+    /// [`Prep::rectify_and_prepare`] for `frame` (timed as feature work).
+    fn rectify_and_prepare(
+        &mut self,
+        frame: &Frame,
+        omega: Option<DVec3>,
+    ) -> Result<(Option<Frame>, FrameData), SlamError> {
         let t = Instant::now();
-        let data = self.prep().prepare(frame, self.encoders.as_mut());
+        let prepared = self
+            .prep()
+            .rectify_and_prepare(frame, omega, self.encoders.as_mut());
         self.stages.features += secs_since(t);
-        data
+        prepared
     }
 
     /// `frame`'s image at grid resolution, the colours of a keyframe's points (timed as
@@ -1176,15 +1196,9 @@ impl Slam {
 
     /// `frame`'s rolling-shutter timing when it is rectified ([`SystemTuning::rolling_shutter`]).
     fn rolling_timing(&self, frame: &Frame) -> Option<RowTiming> {
-        frame.rolling_shutter.filter(|_| self.tuning.rolling_shutter)
-    }
-
-    /// `frame` rectified for a rolling shutter with `omega` (timed as feature work).
-    fn rectify(&mut self, frame: &Frame, omega: DVec3) -> Frame {
-        let t = Instant::now();
-        let out = rolling_shutter::rectify_frame(frame, omega);
-        self.stages.features += secs_since(t);
-        out
+        frame
+            .rolling_shutter
+            .filter(|_| self.tuning.rolling_shutter)
     }
 
     /// The angular velocity up to the newest tracked pose, when rectifying with it instead of
@@ -1264,18 +1278,10 @@ impl Slam {
             .ahead
             .take()
             .filter(|a| a.index == frame.index && a.omega == first_omega);
-        let rectified;
-        let mut data;
-        match ahead {
-            Some(a) => {
-                rectified = a.rectified;
-                data = a.data?;
-            }
-            None => {
-                rectified = rolling.map(|_| self.rectify(frame, first_omega));
-                data = self.prepare(rectified.as_ref().unwrap_or(frame))?;
-            }
-        }
+        let (rectified, mut data) = match ahead {
+            Some(a) => a.prepared?,
+            None => self.rectify_and_prepare(frame, rolling.map(|_| first_omega))?,
+        };
         let frame = rectified.as_ref().unwrap_or(frame);
         if self.keyframes.is_empty() {
             if self.mode == SlamMode::Prior {
@@ -1345,21 +1351,24 @@ impl Slam {
             self.recent_poses.pop_front();
         }
         // From here on nothing the next frame's preparation reads changes.
-        let job = next
-            .filter(|_| self.encoders.is_none())
-            .map(|n| (n, self.prep(), self.predicted_omega(), self.rolling_timing(n)));
+        let job = next.filter(|_| self.encoders.is_none()).map(|n| {
+            (
+                n,
+                self.prep(),
+                self.predicted_omega(),
+                self.rolling_timing(n),
+            )
+        });
         let (done, ahead) = rayon::join(
             || self.finish_frame(source_frame, frame, data, first_omega, pose, lost, flow, r),
             || {
                 job.map(|(n, prep, omega, rolling)| {
                     let t = Instant::now();
-                    let rectified = rolling.map(|_| rolling_shutter::rectify_frame(n, omega));
-                    let data = prep.prepare(rectified.as_ref().unwrap_or(n), None);
+                    let prepared = prep.rectify_and_prepare(n, rolling.map(|_| omega), None);
                     Ahead {
                         index: n.index,
                         omega,
-                        rectified,
-                        data,
+                        prepared,
                         secs: secs_since(t),
                     }
                 })
@@ -1405,9 +1414,10 @@ impl Slam {
             Some(omega) => {
                 // The image is rectified again with the angular velocity measured up to its
                 // own tracked pose (half a frame of lag instead of the prediction's two).
-                rekey = self.rectify(source_frame, omega);
-                data = self.prepare(&rekey)?;
-                &rekey
+                let (rectified, rekeyed) = self.rectify_and_prepare(source_frame, Some(omega))?;
+                rekey = rectified;
+                data = rekeyed;
+                rekey.as_ref().unwrap_or(source_frame)
             }
             None => frame,
         };

@@ -334,7 +334,11 @@ mod tests {
                 let bits = |r: &[[f32; 2]]| -> Vec<[u32; 2]> {
                     r.iter().map(|p| [p[0].to_bits(), p[1].to_bits()]).collect()
                 };
-                assert_eq!(bits(&row), bits(want_row), "portable row {y} (omega {omega})");
+                assert_eq!(
+                    bits(&row),
+                    bits(want_row),
+                    "portable row {y} (omega {omega})"
+                );
             }
         }
     }
