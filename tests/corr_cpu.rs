@@ -464,6 +464,44 @@ fn results_do_not_depend_on_thread_count() {
     assert_eq!(many, one);
 }
 
+/// Maps given one slice per frame (separate allocations, as the system passes its keyframes')
+/// look up exactly as the same maps in one contiguous slice; a frame of the wrong size is
+/// reported with its index.
+#[test]
+fn per_frame_maps_match_contiguous_maps() {
+    let (h, w, d) = (7, 9, 8);
+    let feats = reference::random_features(3, 3, h, w, d);
+    let contiguous = FeatureMaps::new(&feats, 3, h, w, d).unwrap();
+    let owned: Vec<Vec<f32>> = feats.chunks_exact(h * w * d).map(<[f32]>::to_vec).collect();
+    let split = FeatureMaps::from_frames(owned.iter().map(|f| &f[..]).collect(), h, w, d).unwrap();
+    assert_eq!(split.frames(), 3);
+    let coords = reference::stress_coords(4, 3, h, w);
+    let cpu = CpuCorr::new(CorrConfig::default()).unwrap();
+    let stored = |m: &FeatureMaps| {
+        cpu.lookup(&cpu.build(m, &edges()).unwrap(), &coords)
+            .unwrap()
+    };
+    assert_eq!(stored(&split), stored(&contiguous));
+    let alt = |m: &FeatureMaps| cpu.lookup_alt(m, &edges(), &coords).unwrap();
+    assert_eq!(alt(&split), alt(&contiguous));
+    // Swapping two frames changes the lookups (the test above is not vacuous).
+    let swapped =
+        FeatureMaps::from_frames(vec![&owned[1][..], &owned[0][..], &owned[2][..]], h, w, d)
+            .unwrap();
+    assert_ne!(alt(&swapped), alt(&contiguous));
+    let err = FeatureMaps::from_frames(vec![&owned[0][..], &owned[1][1..]], h, w, d).unwrap_err();
+    assert!(
+        matches!(
+            err,
+            CorrError::Shape {
+                what: "feature map",
+                ..
+            }
+        ) && err.to_string().contains("frame 1"),
+        "{err}"
+    );
+}
+
 #[test]
 fn bad_inputs_are_reported() {
     let feats = vec![0.0f32; 2 * 3 * 4 * 6];

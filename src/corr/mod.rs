@@ -207,11 +207,12 @@ impl Edge {
     }
 }
 
-/// Feature maps of several frames: `[frames, H, W, D]` f32, channel-last, row-major.
-#[derive(Clone, Copy, Debug)]
+/// Feature maps of several frames, each `[H, W, D]` f32, channel-last, row-major: one
+/// contiguous `[frames, H, W, D]` slice ([`Self::new`]) or a slice per frame
+/// ([`Self::from_frames`], which spares the system a copy of its keyframes' maps per call).
+#[derive(Clone, Debug)]
 pub struct FeatureMaps<'a> {
-    data: &'a [f32],
-    frames: usize,
+    maps: Vec<&'a [f32]>,
     h: usize,
     w: usize,
     d: usize,
@@ -227,20 +228,7 @@ impl<'a> FeatureMaps<'a> {
         w: usize,
         d: usize,
     ) -> Result<Self, CorrError> {
-        if d == 0 || !d.is_multiple_of(FEATURE_DIM_MULTIPLE) {
-            return Err(CorrError::Config {
-                field: "feature dim D",
-                value: d.to_string(),
-                expected: format!("a positive multiple of {FEATURE_DIM_MULTIPLE}"),
-            });
-        }
-        if h == 0 || w == 0 {
-            return Err(CorrError::Shape {
-                what: "feature maps",
-                expected: "H ≥ 1 and W ≥ 1".to_string(),
-                got: format!("H = {h}, W = {w}"),
-            });
-        }
+        Self::check_shape(h, w, d)?;
         let expected = frames
             .checked_mul(h * w * d)
             .ok_or_else(|| CorrError::Shape {
@@ -256,22 +244,54 @@ impl<'a> FeatureMaps<'a> {
             });
         }
         Ok(Self {
-            data,
-            frames,
+            maps: data.chunks_exact(h * w * d).collect(),
             h,
             w,
             d,
         })
     }
 
-    /// All values, `[frames, H, W, D]`.
-    pub fn data(&self) -> &'a [f32] {
-        self.data
+    /// Wraps one `[H, W, D]` map per frame (`h · w · d` values each); the same shape rules
+    /// as [`Self::new`].
+    pub fn from_frames(
+        maps: Vec<&'a [f32]>,
+        h: usize,
+        w: usize,
+        d: usize,
+    ) -> Result<Self, CorrError> {
+        Self::check_shape(h, w, d)?;
+        let n = h * w * d;
+        if let Some((f, m)) = maps.iter().enumerate().find(|(_, m)| m.len() != n) {
+            return Err(CorrError::Shape {
+                what: "feature map",
+                expected: format!("frame {f}: [{h}, {w}, {d}] = {n} values"),
+                got: format!("{} values", m.len()),
+            });
+        }
+        Ok(Self { maps, h, w, d })
+    }
+
+    fn check_shape(h: usize, w: usize, d: usize) -> Result<(), CorrError> {
+        if d == 0 || !d.is_multiple_of(FEATURE_DIM_MULTIPLE) {
+            return Err(CorrError::Config {
+                field: "feature dim D",
+                value: d.to_string(),
+                expected: format!("a positive multiple of {FEATURE_DIM_MULTIPLE}"),
+            });
+        }
+        if h == 0 || w == 0 {
+            return Err(CorrError::Shape {
+                what: "feature maps",
+                expected: "H ≥ 1 and W ≥ 1".to_string(),
+                got: format!("H = {h}, W = {w}"),
+            });
+        }
+        Ok(())
     }
 
     /// Number of frames.
     pub fn frames(&self) -> usize {
-        self.frames
+        self.maps.len()
     }
 
     /// Height H (rows).
@@ -296,8 +316,7 @@ impl<'a> FeatureMaps<'a> {
 
     /// The `[H, W, D]` map of frame `f` (callers check `f < frames`).
     pub fn frame(&self, f: usize) -> &'a [f32] {
-        let n = self.pixels() * self.d;
-        &self.data[f * n..(f + 1) * n]
+        self.maps[f]
     }
 
     /// `1 / sqrt(D)`, the correlation scale.
@@ -308,12 +327,12 @@ impl<'a> FeatureMaps<'a> {
     /// Checks that every edge names existing frames.
     pub fn check_edges(&self, edges: &[Edge]) -> Result<(), CorrError> {
         for (n, e) in edges.iter().enumerate() {
-            if e.i >= self.frames || e.j >= self.frames {
+            if e.i >= self.frames() || e.j >= self.frames() {
                 return Err(CorrError::EdgeOutOfRange {
                     edge: n,
                     i: e.i,
                     j: e.j,
-                    frames: self.frames,
+                    frames: self.frames(),
                 });
             }
         }

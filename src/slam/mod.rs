@@ -249,9 +249,11 @@ pub struct SystemTuning {
     /// Bound on the correlation buffer of a BA round, bytes: with a pixelwise operator (the
     /// weight-free one) the round looks up and evaluates its edges in chunks that fit (at
     /// least one edge each), which gives the same outputs as one chunk. Default
-    /// [`CORR_SCRATCH_KEEP_BYTES`] (the frontend's windows fit in one chunk; the backend's
-    /// hundreds of edges in one buffer had taken TUM fr1/rpy's peak RSS to 380 MiB, now
-    /// 262-331 MiB, and KITTI's to 1040 MiB, now 620-665 MiB).
+    /// [`DEFAULT_CORR_CHUNK_BYTES`] (the backend's hundreds of edges in one buffer had taken
+    /// TUM fr1/rpy's peak RSS to 380 MiB, now 262-331 MiB, and KITTI's to 1040 MiB, now
+    /// 620-665 MiB; every page of the buffer that a call touches for the first time is a page
+    /// fault, which costs several µs on a virtual machine, so a smaller chunk that the
+    /// frontend and the backend share is faster than a window in one chunk).
     pub corr_chunk_bytes: usize,
     /// The weight-free operator's settings.
     pub operator: ClassicalConfig,
@@ -294,6 +296,9 @@ pub const DEFAULT_REUSE_TOL_CELLS: f64 = 0.05;
 /// Largest correlation buffer kept from one tracking or BA call for the next, bytes: the
 /// frontend's (about 28 MB at 320 x 240 with 30 edges) is kept, the final backend's is not.
 pub const CORR_SCRATCH_KEEP_BYTES: usize = 64 << 20;
+/// Default [`SystemTuning::corr_chunk_bytes`]: 17 edges at 320 x 240 (a TUM frontend window
+/// of about 30 edges in two chunks), 6 at KITTI's 800 x 240.
+pub const DEFAULT_CORR_CHUNK_BYTES: usize = 16 << 20;
 /// Default lost frames in a row before the run stops.
 pub const DEFAULT_MAX_LOST_FRAMES: usize = 10;
 /// [`Slam::backend_name`] on the GPU (the name `summary.json` reports).
@@ -387,7 +392,7 @@ impl Default for SystemTuning {
             rolling_shutter_span: DEFAULT_ROLLING_SHUTTER_SPAN,
             rolling_shutter_rekey: true,
             reuse_tol_cells: DEFAULT_REUSE_TOL_CELLS,
-            corr_chunk_bytes: CORR_SCRATCH_KEEP_BYTES,
+            corr_chunk_bytes: DEFAULT_CORR_CHUNK_BYTES,
             refill: true,
             refill_max_pending: DEFAULT_REFILL_MAX_PENDING,
             operator: ClassicalConfig::default(),
@@ -450,8 +455,10 @@ struct FrameData {
     /// cnet's hidden-state init and context (learned operator only).
     context: Option<crate::net::ContextMaps>,
     luma: Luma,
-    features: FeatureMap,
-    right: Option<(Luma, FeatureMap)>,
+    /// Shared, so that a BA call can borrow the maps of its keyframes while it updates their
+    /// poses and depths, without copying them.
+    features: Arc<FeatureMap>,
+    right: Option<(Luma, Arc<FeatureMap>)>,
     sensor_disp: Option<Vec<f64>>,
 }
 
@@ -495,7 +502,13 @@ impl Keyframe {
     fn freeze(&mut self) {
         self.frozen = true;
         self.data.luma.data = Vec::new();
-        self.data.features.data = Vec::new();
+        let f = &self.data.features;
+        self.data.features = Arc::new(FeatureMap {
+            data: Vec::new(),
+            height: f.height,
+            width: f.width,
+            dim: f.dim,
+        });
         self.data.right = None;
         self.data.sensor_disp = None;
         self.data.context = None;
@@ -663,7 +676,7 @@ impl Prep {
             (SlamMode::Stereo, Some(img)) => {
                 let l = Luma::from_rgb(img);
                 let f = self.features_of(&mut encoders, img, &l)?;
-                Some((l, f))
+                Some((l, Arc::new(f)))
             }
             (SlamMode::Stereo, None) => {
                 return Err(SlamError::Input(format!(
@@ -693,7 +706,7 @@ impl Prep {
             frame_id: frame.index as u64,
             context,
             luma,
-            features,
+            features: Arc::new(features),
             right,
             sensor_disp,
         })
@@ -1117,7 +1130,7 @@ impl Slam {
 
     /// Bytes the keyframes hold (images, features, depths), plus the frames waiting for the
     /// refill (at most [`SystemTuning::refill_max_pending`]) and the operator outputs kept for
-    /// reuse (the last BA's edges) and the correlation buffer kept between calls. Only the
+    /// reuse (the edges among the unfrozen keyframes) and the correlation buffer kept between calls. Only the
     /// newest `video.buffer` keyframes keep images and features, so this grows by a few KiB
     /// per keyframe beyond the buffer (pose, depths and a thumbnail for the point cloud).
     pub fn memory_bytes(&self) -> usize {
@@ -1640,14 +1653,19 @@ impl Slam {
         let n_edges = if stereo { 2 } else { 1 };
         let d = self.feature_dim();
         // Feature maps [kf, frame, (frame right)].
-        let mut fdata = Vec::with_capacity((2 + stereo as usize) * hw * d);
-        fdata.extend_from_slice(&self.keyframes[r].data.features.data);
-        fdata.extend_from_slice(&data.features.data);
+        let mut maps = vec![
+            self.keyframes[r].data.features.clone(),
+            data.features.clone(),
+        ];
         if let (true, Some((_, rf))) = (stereo, &data.right) {
-            fdata.extend_from_slice(&rf.data);
+            maps.push(rf.clone());
         }
-        let frames = 2 + stereo as usize;
-        let fmaps = FeatureMaps::new(&fdata, frames, self.gh, self.gw, d)?;
+        let fmaps = FeatureMaps::from_frames(
+            maps.iter().map(|f| &f.data[..]).collect(),
+            self.gh,
+            self.gw,
+            d,
+        )?;
         let corr_edges: Vec<CorrEdge> = (0..n_edges).map(|e| CorrEdge::new(0, 1 + e)).collect();
         let mut coords = vec![0.0f32; n_edges * hw * 2];
         let mut valid = vec![false; n_edges * hw];
@@ -1905,22 +1923,26 @@ impl Slam {
         if edges.is_empty() {
             return Ok(());
         }
-        let frames = if stereo { 2 * m } else { m };
-        let mut fdata = Vec::with_capacity(frames * hw * d);
-        for a in 0..m {
-            fdata.extend_from_slice(&self.keyframes[start + a].data.features.data);
-        }
+        // Feature maps [left 0..m, (right 0..m)], shared with the keyframes, not copied.
+        let mut maps: Vec<Arc<FeatureMap>> = (start..end)
+            .map(|k| self.keyframes[k].data.features.clone())
+            .collect();
         if stereo {
-            for a in 0..m {
-                let Some((_, rf)) = &self.keyframes[start + a].data.right else {
+            for k in start..end {
+                let Some((_, rf)) = &self.keyframes[k].data.right else {
                     return Err(SlamError::Input(
                         "stereo keyframe without a right image".into(),
                     ));
                 };
-                fdata.extend_from_slice(&rf.data);
+                maps.push(rf.clone());
             }
         }
-        let fmaps = FeatureMaps::new(&fdata, frames, self.gh, self.gw, d)?;
+        let fmaps = FeatureMaps::from_frames(
+            maps.iter().map(|f| &f.data[..]).collect(),
+            self.gh,
+            self.gw,
+            d,
+        )?;
         let corr_edges: Vec<CorrEdge> = edges
             .iter()
             .map(|e| match e.target_camera {
@@ -2110,7 +2132,13 @@ impl Slam {
             }
         }
         if reuse_outputs {
-            self.target_cache.retain(&keys);
+            let live: std::collections::HashSet<u64> = self
+                .keyframes
+                .iter()
+                .filter(|k| !k.frozen)
+                .map(|k| k.data.frame_id)
+                .collect();
+            self.target_cache.retain_between(|id| live.contains(&id));
         }
         self.keep_corr_buffer(corr_buffer);
         Ok(())
@@ -2197,6 +2225,11 @@ impl Slam {
                 Vec::new()
             };
             tracing::debug!(edges = proximity.len(), "backend proximity edges");
+            tracing::debug!(
+                edges = self.target_cache.len(),
+                bytes = self.target_cache.memory_bytes(),
+                "operator outputs kept for reuse"
+            );
             self.backend_proximity_edges = proximity.len();
             self.window_ba_with(
                 first_active,

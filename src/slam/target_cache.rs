@@ -20,10 +20,13 @@
 //! The stored reprojection is the one of the last evaluation, not of the last round, so a
 //! pixel that drifts slowly is re-evaluated once the drift adds up to `τ`.
 //!
-//! The system keeps one cache for the frontend and backend, which holds only the edges of the
-//! last BA call ([`TargetCache::retain`]), so its size is bounded by the largest window's edges
-//! (about 34 kB per edge at a 40 x 30 grid); tracking a frame uses a cache of its own for the
-//! rounds of that call. Measured on TUM fr1/rpy (rgbd, 120 frames): 88 % of the BA rounds'
+//! The system keeps one cache for the frontend and backend. It holds every edge evaluated
+//! between two keyframes that can still take part in a BA ([`TargetCache::retain_between`]:
+//! not yet frozen out of the keyframe buffer), so an edge that left the frontend's window keeps
+//! its outputs for the global backend, whose first round then evaluates only the pixels that
+//! moved since (TUM fr1/rpy rgbd: the backend 1.06–1.22 → 0.77–0.84 s). Its size is bounded by
+//! the edges among the buffer's keyframes (about 34 kB per edge at a 40 x 30 grid); tracking a
+//! frame uses a cache of its own for the rounds of that call. Measured on TUM fr1/rpy (rgbd, 120 frames): 88 % of the BA rounds'
 //! pixel outputs and 54 % of the tracking rounds' are reused.
 //! Deterministic: entries are found by key, never iterated in hash order.
 
@@ -235,10 +238,11 @@ impl TargetCache {
         )
     }
 
-    /// Drops every edge not in `keys` (call after a BA with that BA's edges).
-    pub fn retain(&mut self, keys: &[EdgeKey]) {
-        let keep: std::collections::HashSet<EdgeKey> = keys.iter().copied().collect();
-        self.entries.retain(|k, _| keep.contains(k));
+    /// Drops every edge that does not join two frames for which `live` holds (call after a
+    /// BA with the ids of the keyframes that can still take part in one).
+    pub fn retain_between(&mut self, live: impl Fn(u64) -> bool) {
+        self.entries
+            .retain(|k, _| live(k.source_id) && live(k.target_id));
     }
 
     /// Edges held.
@@ -338,9 +342,12 @@ mod tests {
     }
 
     #[test]
-    fn retain_keeps_only_the_named_edges() {
+    fn retain_keeps_only_the_edges_between_live_frames() {
         let mut cache = TargetCache::new(0.1);
-        let other = EdgeKey { right: true, ..KEY };
+        let other = EdgeKey {
+            target_id: KEY.target_id + 10,
+            ..KEY
+        };
         let coords = vec![0.0; 2];
         let valid = vec![true];
         for key in [KEY, other] {
@@ -348,7 +355,7 @@ mod tests {
             cache.merge(&[key], &coords, &valid, &[false], &mut d, &mut w, &mut e);
         }
         assert_eq!(cache.len(), 2);
-        cache.retain(&[other]);
+        cache.retain_between(|id| id != KEY.target_id);
         assert_eq!(cache.len(), 1);
         assert_eq!(cache.reusable(&[KEY], &coords, &valid), vec![false]);
         assert_eq!(cache.reusable(&[other], &coords, &valid), vec![true]);
