@@ -336,15 +336,42 @@ pub trait Dataset: Send + Sync {
     fn ground_truth(&self) -> Option<&Trajectory>;
 }
 
-/// Frames [`for_each_prefetched`] decodes ahead of the consumer.
-pub const PREFETCH_FRAMES: usize = 2;
+/// Frames [`for_each_prefetched`] decodes ahead of the consumer: the slack that lets the
+/// loader, at [`LOADER_NICE`], do its work in the consumer's idle moments (a few MB at most).
+pub const PREFETCH_FRAMES: usize = 4;
+
+/// Nice value of the loader thread on Linux (19, the lowest priority). The consumer's
+/// parallel loops split their work evenly between the cores, so a worker that the loader
+/// preempts holds up the whole loop while the other core waits; at the lowest priority the
+/// loader runs in the gaps between the loops instead (and at full speed whenever the consumer
+/// waits for a frame). TUM fr1/rpy rgbd on 2 cores, five and six interleaved runs: wall time
+/// 0.905 and 0.945 of the run at normal priority (median ratios), CPU time 0.945 and 0.972.
+pub const LOADER_NICE: i32 = 19;
+
+/// Lowers the calling thread's scheduling priority to [`LOADER_NICE`] (Linux only, where the
+/// nice value is per thread; elsewhere a no-op: on other Unixes it would apply to the whole
+/// process). A failure only costs speed, so it is logged, not returned.
+fn lower_loader_priority() {
+    #[cfg(target_os = "linux")]
+    {
+        // SAFETY: `setpriority` takes plain integers and touches no memory of ours; with
+        // `PRIO_PROCESS` and `who = 0` Linux applies it to the calling thread alone.
+        let rc = unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, LOADER_NICE) };
+        if rc != 0 {
+            tracing::debug!(
+                error = %std::io::Error::last_os_error(),
+                "could not lower the loader thread's priority"
+            );
+        }
+    }
+}
 
 /// Calls `consume(i, frame)` for every frame of `dataset` in order, while a loader thread
 /// reads and decodes up to [`PREFETCH_FRAMES`] frames ahead (decoding is single-threaded and
-/// would otherwise leave a core idle). `consume` returns false to stop early; the loader then
-/// stops after the frame it is decoding. Returns the seconds `consume`'s caller spent waiting
-/// for frames. The frames arrive in order and are the same as [`Dataset::frame`]'s, so the
-/// run stays deterministic.
+/// would otherwise leave a core idle), at the lowest priority ([`LOADER_NICE`]). `consume`
+/// returns false to stop early; the loader then stops after the frame it is decoding. Returns
+/// the seconds `consume`'s caller spent waiting for frames. The frames arrive in order and are
+/// the same as [`Dataset::frame`]'s, so the run stays deterministic.
 pub fn for_each_prefetched(
     dataset: &dyn Dataset,
     mut consume: impl FnMut(usize, Result<Frame, DatasetError>) -> bool,
@@ -353,6 +380,7 @@ pub fn for_each_prefetched(
     std::thread::scope(|scope| {
         let (tx, rx) = std::sync::mpsc::sync_channel(PREFETCH_FRAMES);
         scope.spawn(move || {
+            lower_loader_priority();
             for i in 0..dataset.len() {
                 let frame = dataset.frame(i);
                 let failed = frame.is_err();
@@ -527,4 +555,106 @@ pub(crate) fn dir_name(path: &Path) -> String {
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_else(|| canon.display().to_string())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::Mutex;
+
+    /// A dataset of tiny frames that records, per load, the frame and the loading thread's
+    /// id and nice value.
+    struct Recording {
+        frames: usize,
+        loads: Mutex<Vec<(usize, std::thread::ThreadId, i32)>>,
+    }
+
+    fn nice() -> i32 {
+        #[cfg(target_os = "linux")]
+        // SAFETY: plain integers in and out.
+        return unsafe { libc::getpriority(libc::PRIO_PROCESS, 0) };
+        #[cfg(not(target_os = "linux"))]
+        0
+    }
+
+    impl Dataset for Recording {
+        fn name(&self) -> &str {
+            "recording"
+        }
+        fn len(&self) -> usize {
+            self.frames
+        }
+        fn intrinsics(&self) -> Intrinsics {
+            Intrinsics::new(4.0, 4.0, 2.0, 2.0)
+        }
+        fn image_size(&self) -> (u32, u32) {
+            (4, 4)
+        }
+        fn stereo(&self) -> Option<StereoRig> {
+            None
+        }
+        fn has_depth(&self) -> bool {
+            false
+        }
+        fn timestamp_secs(&self, i: usize) -> Result<f64, DatasetError> {
+            Ok(i as f64)
+        }
+        fn frame(&self, i: usize) -> Result<Frame, DatasetError> {
+            let me = (i, std::thread::current().id(), nice());
+            self.loads.lock().unwrap().push(me);
+            Ok(Frame {
+                index: i,
+                tstamp_secs: i as f64,
+                image: image::RgbImage::new(4, 4),
+                right: None,
+                intrinsics: self.intrinsics(),
+                depth_m: None,
+                depth_tstamp_secs: None,
+                rolling_shutter: None,
+            })
+        }
+        fn ground_truth(&self) -> Option<&Trajectory> {
+            None
+        }
+    }
+
+    /// Frames arrive in order, loaded on another thread at the loader's low priority (Linux);
+    /// stopping early stops the loader within the prefetch depth.
+    #[test]
+    fn prefetch_loads_in_order_on_a_low_priority_thread_and_stops_early() {
+        let dataset = Recording {
+            frames: 40,
+            loads: Mutex::new(Vec::new()),
+        };
+        let consumer_nice = nice();
+        let mut seen = Vec::new();
+        for_each_prefetched(&dataset, |i, frame| {
+            assert_eq!(frame.unwrap().index, i);
+            seen.push(i);
+            i < 5
+        });
+        assert_eq!(seen, (0..=5).collect::<Vec<_>>());
+        let loads = dataset.loads.into_inner().unwrap();
+        assert!(
+            loads.len() <= 6 + PREFETCH_FRAMES + 1,
+            "{} loads",
+            loads.len()
+        );
+        let consumer = std::thread::current().id();
+        for (n, (i, thread, nice)) in loads.iter().enumerate() {
+            assert_eq!(*i, n);
+            assert_ne!(
+                *thread, consumer,
+                "frame {i} loaded on the consumer's thread"
+            );
+            if cfg!(target_os = "linux") {
+                assert_eq!(*nice, LOADER_NICE, "frame {i}");
+            }
+        }
+        assert_eq!(
+            nice(),
+            consumer_nice,
+            "the consumer's priority is left alone"
+        );
+    }
 }
