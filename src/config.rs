@@ -818,6 +818,7 @@ fn key_reference() -> Result<toml::Table, ConfigError> {
     r.input.crop = Some(TUM_CROP);
     r.input.max_frames = Some(1);
     r.system.frontend_iters = Some(crate::slam::DEFAULT_FRONTEND_ITERS);
+    r.system.reuse_tol_cells = Some(crate::slam::DEFAULT_REUSE_TOL_CELLS);
     to_table(&r)
 }
 

@@ -540,7 +540,7 @@ fn chunked_ba_rounds_give_the_same_trajectory() {
 /// every pixel in every round.
 #[test]
 fn reused_operator_outputs_keep_the_accuracy() {
-    let (every, _d1) = sim_run_with(SlamMode::Rgbd, 40, |c| c.system.reuse_tol_cells = 0.0);
+    let (every, _d1) = sim_run_with(SlamMode::Rgbd, 40, |c| c.system.reuse_tol_cells = Some(0.0));
     let (reused, _d2) = sim_run(SlamMode::Rgbd, 40);
     let ate = |s: &densa::slam::output::RunSummary| s.accuracy.as_ref().unwrap().ate_rmse_m;
     let fraction = reused.reused_output_fraction.unwrap();

@@ -393,6 +393,17 @@ fn frontend_rounds_are_unset_by_default_and_a_toml_value_round_trips() {
 }
 
 #[test]
+fn reuse_tolerance_is_unset_by_default_and_a_toml_value_round_trips() {
+    // Unset: each mode takes its own default (`Slam` reuses over 0.1 cells in rgbd, 0.05
+    // elsewhere).
+    assert_eq!(SlamConfig::tum().system.reuse_tol_cells, None);
+    let c = SlamConfig::from_toml_str("[system]\nreuse_tol_cells = 0.02\n", Preset::Tum).unwrap();
+    assert_eq!(c.system.reuse_tol_cells, Some(0.02));
+    let text = c.to_toml_string().unwrap();
+    assert_eq!(SlamConfig::from_toml_str(&text, Preset::Droid).unwrap(), c);
+}
+
+#[test]
 fn config_unknown_key_names_key_and_file() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("bad.toml");

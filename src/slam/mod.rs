@@ -241,11 +241,12 @@ pub struct SystemTuning {
     /// Frontend, backend and tracking rounds reuse the update operator's output at a pixel
     /// whose reprojection moved by at most this many grid cells (both axes) since it was last
     /// evaluated ([`target_cache`]; weight-free operator only). 0 evaluates every pixel in
-    /// every round. Default [`DEFAULT_REUSE_TOL_CELLS`] (TUM fr1/rpy, 120 frames: rgbd 14.5 mm
-    /// at 5.4 fps evaluating every pixel, 14.6 mm reusing in BA rounds, 14.8 mm at 13.4 fps
-    /// reusing in tracking rounds too, with the other speed-ups of the same change; mono
-    /// 29.7 → 26.6 mm).
-    pub reuse_tol_cells: f64,
+    /// every round. Unset (the default), the mode's: [`DEFAULT_REUSE_TOL_CELLS_RGBD`] in rgbd
+    /// mode, [`DEFAULT_REUSE_TOL_CELLS`] in the others; a value set here applies to every
+    /// mode. (TUM fr1/rpy, 120 frames, when it was introduced: rgbd 14.5 mm at 5.4 fps
+    /// evaluating every pixel, 14.6 mm reusing in BA rounds, 14.8 mm at 13.4 fps reusing in
+    /// tracking rounds too, with the other speed-ups of the same change; mono 29.7 → 26.6 mm.)
+    pub reuse_tol_cells: Option<f64>,
     /// Bound on the correlation buffer of a BA round, bytes: with a pixelwise operator (the
     /// weight-free one) the round looks up and evaluates its edges in chunks that fit (at
     /// least one edge each), which gives the same outputs as one chunk. Default
@@ -291,11 +292,28 @@ pub const DEFAULT_ROLLING_SHUTTER_SPAN: usize = 2;
 /// A tracked rolling-shutter frame is rectified again only when the new angular velocity
 /// moves some pixel by at least this much, input pixels (1/32 of a grid cell at stride 8).
 pub const REKEY_MIN_SHIFT_PX: f64 = 0.25;
-/// Default [`SystemTuning::reuse_tol_cells`], grid cells.
+/// Default [`SystemTuning::reuse_tol_cells`] outside rgbd mode, grid cells.
 pub const DEFAULT_REUSE_TOL_CELLS: f64 = 0.05;
+/// Default [`SystemTuning::reuse_tol_cells`] in rgbd mode, grid cells: the sensor's depth term
+/// holds the window, so outputs can be reused over twice the motion. TUM fr1/rpy, 120 frames,
+/// at seven rolling-shutter readouts (28, 29, 29.5, 30, 30.5, 31, 32 ms): 0.05 gave 15.9 /
+/// 13.8 / 20.3 / 14.1 / 15.5 / 15.6 / 17.0 mm (mean 16.0), 0.075 mean 15.6, 0.1 gave 14.2 /
+/// 15.2 / 14.5 / 13.7 / 16.2 / 15.4 / 13.0 mm (mean 14.6, rotation 0.81-0.90°), 0.125 16.2 to
+/// 18.2 mm over three of them; eight interleaved runs at 30 ms: wall 0.896, CPU 0.881 of
+/// 0.05's (median ratios). Mono keeps 0.05: 0.1 gave 29.5 / 29.1 / 33.9 mm at 29 / 30 / 31 ms
+/// against 29.7 / 26.7 / 27.8.
+pub const DEFAULT_REUSE_TOL_CELLS_RGBD: f64 = 0.1;
 /// Largest correlation buffer kept from one tracking or BA call for the next, bytes: the
 /// frontend's (about 28 MB at 320 x 240 with 30 edges) is kept, the final backend's is not.
 pub const CORR_SCRATCH_KEEP_BYTES: usize = 64 << 20;
+/// [`SystemTuning::reuse_tol_cells`], or the mode's default when unset.
+fn reuse_tol_cells(tuning: &SystemTuning, mode: SlamMode) -> f64 {
+    tuning.reuse_tol_cells.unwrap_or(match mode {
+        SlamMode::Rgbd => DEFAULT_REUSE_TOL_CELLS_RGBD,
+        _ => DEFAULT_REUSE_TOL_CELLS,
+    })
+}
+
 /// Default [`SystemTuning::corr_chunk_bytes`]: 17 edges at 320 x 240 (a TUM frontend window
 /// of about 30 edges in two chunks), 6 at KITTI's 800 x 240.
 pub const DEFAULT_CORR_CHUNK_BYTES: usize = 16 << 20;
@@ -391,7 +409,7 @@ impl Default for SystemTuning {
             rolling_shutter: true,
             rolling_shutter_span: DEFAULT_ROLLING_SHUTTER_SPAN,
             rolling_shutter_rekey: true,
-            reuse_tol_cells: DEFAULT_REUSE_TOL_CELLS,
+            reuse_tol_cells: None,
             corr_chunk_bytes: DEFAULT_CORR_CHUNK_BYTES,
             refill: true,
             refill_max_pending: DEFAULT_REFILL_MAX_PENDING,
@@ -815,10 +833,11 @@ impl Slam {
             ));
         }
         let tuning = config.system;
-        if !(tuning.reuse_tol_cells >= 0.0 && tuning.reuse_tol_cells.is_finite()) {
+        let reuse_tol = reuse_tol_cells(&tuning, mode);
+        if !(reuse_tol >= 0.0 && reuse_tol.is_finite()) {
             return Err(SlamError::Input(format!(
-                "system.reuse_tol_cells: expected a finite number >= 0 (grid cells), got {}",
-                tuning.reuse_tol_cells
+                "system.reuse_tol_cells: expected a finite number >= 0 (grid cells), got \
+                 {reuse_tol}"
             )));
         }
         let extractor = FeatureExtractor::new(&config.features)?;
@@ -865,7 +884,7 @@ impl Slam {
             backend_proximity_edges: 0,
             prior: None,
             gpu: None,
-            target_cache: target_cache::TargetCache::new(tuning.reuse_tol_cells as f32),
+            target_cache: target_cache::TargetCache::new(reuse_tol as f32),
             corr_scratch: Vec::new(),
             ahead: None,
             target_reuse: target_cache::ReuseCount::default(),
@@ -967,7 +986,12 @@ impl Slam {
 
     /// Whether BA and tracking rounds reuse operator outputs ([`target_cache`]).
     fn reuses_outputs(&self) -> bool {
-        self.operator.pixelwise() && self.tuning.reuse_tol_cells > 0.0
+        self.operator.pixelwise() && self.reuse_tol_cells() > 0.0
+    }
+
+    /// The reuse tolerance in use ([`SystemTuning::reuse_tol_cells`]), grid cells.
+    fn reuse_tol_cells(&self) -> f64 {
+        reuse_tol_cells(&self.tuning, self.mode)
     }
 
     /// The frontend's update rounds per keyframe ([`SystemTuning::frontend_iters`]).
@@ -1684,7 +1708,7 @@ impl Slam {
         // into the refill's re-tracking was measured to cost accuracy (TUM fr1/rpy rgbd 14.8
         // → 15.3 mm), reusing them within the rounds of one call does not.
         let reuse_outputs = self.reuses_outputs();
-        let mut cache = target_cache::TargetCache::new(self.tuning.reuse_tol_cells as f32);
+        let mut cache = target_cache::TargetCache::new(self.reuse_tol_cells() as f32);
         let keys: Vec<EdgeKey> = (0..n_edges)
             .map(|e| EdgeKey {
                 source_id: self.keyframes[r].data.frame_id,
@@ -2331,3 +2355,24 @@ impl Slam {
 
 /// Relative depth agreement for a point to enter the point cloud.
 pub const POINT_CONSISTENCY: f64 = 0.05;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn reuse_tolerance_defaults_by_mode_and_a_set_value_applies_to_every_mode() {
+        let mut tuning = SystemTuning::default();
+        assert_eq!(
+            reuse_tol_cells(&tuning, SlamMode::Rgbd),
+            DEFAULT_REUSE_TOL_CELLS_RGBD
+        );
+        for mode in [SlamMode::Mono, SlamMode::Stereo, SlamMode::Prior] {
+            assert_eq!(reuse_tol_cells(&tuning, mode), DEFAULT_REUSE_TOL_CELLS);
+        }
+        tuning.reuse_tol_cells = Some(0.02);
+        for mode in [SlamMode::Rgbd, SlamMode::Mono] {
+            assert_eq!(reuse_tol_cells(&tuning, mode), 0.02);
+        }
+    }
+}
