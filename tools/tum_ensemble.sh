@@ -3,16 +3,19 @@
 #
 # A single run is deterministic but chaotic: a change far below anything visible (a 1e-3 px
 # change of the rectification map) moved mono from 26.6 to 31.1 mm. Judge a change that is
-# not bit-identical by all six runs, not by one.
+# not bit-identical by all six runs, not by one; three readouts can still mislead (rgbd's
+# reuse tolerance 0.05 gave 13.8 / 14.1 / 15.6 mm at 29 / 30 / 31 ms but 15.9 / 20.3 / 15.5 /
+# 17.0 mm at 28 / 29.5 / 30.5 / 32 ms), so READOUTS widens it.
 #
-# Usage: tools/tum_ensemble.sh [DATA_DIR] [OUT_DIR]   (after `cargo build --release`)
+# Usage: [READOUTS="0.028 0.029 ..."] [MODES="rgbd"] tools/tum_ensemble.sh [DATA_DIR] [OUT_DIR]
+# (after `cargo build --release`)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 data="${1:-${DENSA_DATA:-../shared/data}}/tum_rgbd_fr1_rpy"
 out="${2:-out/tum_ensemble}"
 mkdir -p "$out"
-for mode in rgbd mono; do
-  for readout in 0.029 0.030 0.031; do
+for mode in ${MODES:-rgbd mono}; do
+  for readout in ${READOUTS:-0.029 0.030 0.031}; do
     cfg="$out/readout_$readout.toml"
     printf '[input]\nreadout_s = %s\n' "$readout" > "$cfg"
     dir="$out/$mode-$readout"
