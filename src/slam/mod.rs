@@ -290,8 +290,17 @@ pub const DEFAULT_REFILL_MAX_PENDING: usize = 32;
 /// Default span of the rolling-shutter angular velocity, frames.
 pub const DEFAULT_ROLLING_SHUTTER_SPAN: usize = 2;
 /// A tracked rolling-shutter frame is rectified again only when the new angular velocity
-/// moves some pixel by at least this much, input pixels (1/32 of a grid cell at stride 8).
+/// moves some pixel by at least this much, input pixels (1/32 of a grid cell at stride 8);
+/// in rgbd mode [`REKEY_MIN_SHIFT_PX_RGBD`].
 pub const REKEY_MIN_SHIFT_PX: f64 = 0.25;
+/// [`REKEY_MIN_SHIFT_PX`] in rgbd mode: 0.1 grid cells at stride 8, the distance over which
+/// rgbd reuses operator outputs ([`DEFAULT_REUSE_TOL_CELLS_RGBD`]). On TUM fr1/rpy (120
+/// frames) the largest shift is below it for 49 of the 119 frames after the first (median
+/// 0.87 px), each a feature extraction saved. Seven rolling-shutter readouts (28-32 ms):
+/// 11.6 / 15.9 / 15.2 / 12.8 / 12.6 / 14.0 / 13.7 mm (mean 13.7; 0.25 px: mean 14.6, 0.5 px:
+/// 14.4, 1.5 px: 15.2, never re-rectifying: 18.6). Mono keeps 0.25 px (0.4 px gave 29.8 /
+/// 32.5 / 30.6 mm at 29 / 30 / 31 ms, 0.8 px 36.4 / 30.4 / 22.1, against 29.7 / 26.7 / 27.8).
+pub const REKEY_MIN_SHIFT_PX_RGBD: f64 = 0.8;
 /// Default [`SystemTuning::reuse_tol_cells`] outside rgbd mode, grid cells.
 pub const DEFAULT_REUSE_TOL_CELLS: f64 = 0.05;
 /// Default [`SystemTuning::reuse_tol_cells`] in rgbd mode, grid cells: the sensor's depth term
@@ -306,6 +315,15 @@ pub const DEFAULT_REUSE_TOL_CELLS_RGBD: f64 = 0.1;
 /// Largest correlation buffer kept from one tracking or BA call for the next, bytes: the
 /// frontend's (about 28 MB at 320 x 240 with 30 edges) is kept, the final backend's is not.
 pub const CORR_SCRATCH_KEEP_BYTES: usize = 64 << 20;
+/// The smallest shift that re-rectifies a tracked frame in `mode`, input pixels
+/// ([`REKEY_MIN_SHIFT_PX`], [`REKEY_MIN_SHIFT_PX_RGBD`]).
+fn rekey_min_shift_px(mode: SlamMode) -> f64 {
+    match mode {
+        SlamMode::Rgbd => REKEY_MIN_SHIFT_PX_RGBD,
+        _ => REKEY_MIN_SHIFT_PX,
+    }
+}
+
 /// [`SystemTuning::reuse_tol_cells`], or the mode's default when unset.
 fn reuse_tol_cells(tuning: &SystemTuning, mode: SlamMode) -> f64 {
     tuning.reuse_tol_cells.unwrap_or(match mode {
@@ -1239,7 +1257,7 @@ impl Slam {
     }
 
     /// The angular velocity up to the newest tracked pose, when rectifying with it instead of
-    /// `first` moves some pixel by [`REKEY_MIN_SHIFT_PX`] or more (`|Δω| · max|δ| · f`);
+    /// `first` moves some pixel by [`rekey_min_shift_px`] or more (`|Δω| · max|δ| · f`);
     /// `None` otherwise.
     fn rekey_omega(&self, first: DVec3, timing: &RowTiming, frame: &Frame) -> Option<DVec3> {
         let omega = self.recent_omega(1)?;
@@ -1249,7 +1267,8 @@ impl Slam {
             .abs()
             .max(timing.offset_secs(h - 1.0).abs());
         let f = frame.intrinsics.fx.max(frame.intrinsics.fy);
-        ((omega - first).length() * max_offset * f >= REKEY_MIN_SHIFT_PX).then_some(omega)
+        ((omega - first).length() * max_offset * f >= rekey_min_shift_px(self.mode))
+            .then_some(omega)
     }
 
     /// Whether BA has a depth term (a sensor, or the prior's metric depth).
@@ -2373,6 +2392,18 @@ mod tests {
         tuning.reuse_tol_cells = Some(0.02);
         for mode in [SlamMode::Rgbd, SlamMode::Mono] {
             assert_eq!(reuse_tol_cells(&tuning, mode), 0.02);
+        }
+    }
+
+    #[test]
+    fn rgbd_re_rectifies_only_beyond_its_reuse_distance() {
+        let stride = crate::config::SlamConfig::tum().features.stride as f64;
+        assert_eq!(
+            rekey_min_shift_px(SlamMode::Rgbd),
+            DEFAULT_REUSE_TOL_CELLS_RGBD * stride
+        );
+        for mode in [SlamMode::Mono, SlamMode::Stereo, SlamMode::Prior] {
+            assert_eq!(rekey_min_shift_px(mode), REKEY_MIN_SHIFT_PX);
         }
     }
 }
