@@ -35,28 +35,32 @@ impl BaBackend for CpuBackend {
 /// Bad input is an error; a numerical failure ends the solve with the estimate of the last
 /// completed iteration and a status saying why.
 pub fn solve(problem: &mut DbaProblem, config: &BaConfig) -> Result<BaReport, BaError> {
+    solve_with(problem, config, &mut Linearization::default())
+}
+
+/// [`solve`] with a caller's linearisation buffers, kept from one solve to the next (a SLAM
+/// run solves thousands of windows of similar size; the values left in `lin` are never read,
+/// so the result is the same as [`solve`]'s).
+pub fn solve_with(
+    problem: &mut DbaProblem,
+    config: &BaConfig,
+    lin: &mut Linearization,
+) -> Result<BaReport, BaError> {
     problem.validate()?;
     config.validate()?;
     let mut timings = BaTimings::default();
     let mut status = BaStatus::MaxIterations;
     let mut iterations = 0;
     let mut initial_cost = None;
-    let mut lin = Linearization {
-        geometry: Vec::new(),
-        blocks: Vec::new(),
-        e_k: Vec::new(),
-        c: Vec::new(),
-        w: Vec::new(),
-    };
     for it in 0..config.iterations {
         let t = Instant::now();
-        linearize_into(problem, config, &mut lin);
+        linearize_into(problem, config, lin);
         timings.linearize_ms += ms_since(t);
         if initial_cost.is_none() {
             initial_cost = Some(lin.reprojection_cost() + sensor_cost(problem));
         }
         let t = Instant::now();
-        let sys = reduce(problem, config, &lin);
+        let sys = reduce(problem, config, lin);
         timings.reduce_ms += ms_since(t);
         let t = Instant::now();
         let solved = cholesky_solve(&sys.s, &sys.rhs);
@@ -70,7 +74,7 @@ pub fn solve(problem: &mut DbaProblem, config: &BaConfig) -> Result<BaReport, Ba
         };
         let t = Instant::now();
         let poses = pose_step(&sys.index, &x);
-        let disps = back_substitute(problem, &lin, &sys, &poses);
+        let disps = back_substitute(problem, lin, &sys, &poses);
         if !disps.iter().all(|v| v.is_finite()) {
             status = BaStatus::NonFinite { iteration: it };
             timings.backsub_ms += ms_since(t);

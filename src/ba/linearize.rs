@@ -199,7 +199,7 @@ pub struct EdgeBlock {
 }
 
 /// The linearised problem: per-edge blocks and per edge-pixel depth terms.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, Default)]
 pub struct Linearization {
     /// `[E]` per-edge constants.
     pub geometry: Vec<EdgeGeometry>,
@@ -214,6 +214,15 @@ pub struct Linearization {
 }
 
 impl Linearization {
+    /// Bytes the buffers hold (their capacity).
+    pub fn capacity_bytes(&self) -> usize {
+        use std::mem::size_of;
+        self.geometry.capacity() * size_of::<EdgeGeometry>()
+            + self.blocks.capacity() * size_of::<EdgeBlock>()
+            + self.e_k.capacity() * size_of::<Vec6>()
+            + (self.c.capacity() + self.w.capacity()) * size_of::<f64>()
+    }
+
     /// Total robust reprojection cost (without the RGB-D term).
     pub fn reprojection_cost(&self) -> f64 {
         self.blocks.iter().map(|b| b.cost).sum()
@@ -223,19 +232,14 @@ impl Linearization {
 /// Linearises every edge (parallel over edges; deterministic: each edge is summed in pixel
 /// order by one thread).
 pub fn linearize(problem: &DbaProblem, config: &BaConfig) -> Linearization {
-    let mut lin = Linearization {
-        geometry: Vec::new(),
-        blocks: Vec::new(),
-        e_k: Vec::new(),
-        c: Vec::new(),
-        w: Vec::new(),
-    };
+    let mut lin = Linearization::default();
     linearize_into(problem, config, &mut lin);
     lin
 }
 
-/// [`linearize`] into `lin`, reusing its buffers (the solver keeps one across iterations:
-/// fresh multi-megabyte allocations cost page faults on every iteration).
+/// [`linearize`] into `lin`, reusing its buffers (the solver keeps one across iterations, and
+/// [`super::cpu::solve_with`] across solves: fresh multi-megabyte allocations cost page faults
+/// every time).
 pub fn linearize_into(problem: &DbaProblem, config: &BaConfig, lin: &mut Linearization) {
     let hw = problem.pixels();
     let ne = problem.edges.len();

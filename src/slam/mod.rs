@@ -629,6 +629,9 @@ pub struct Slam {
     /// The last call's correlation buffer, kept for the next one when at most
     /// [`CORR_SCRATCH_KEEP_BYTES`] ([`Slam::take_corr_buffer`]).
     corr_scratch: Vec<f32>,
+    /// The CPU BA's linearisation buffers, kept from one solve to the next
+    /// ([`ba::cpu::solve_with`]); behind a lock because solves run from `&self`.
+    ba_workspace: std::sync::Mutex<ba::linearize::Linearization>,
     /// The next frame, rectified and prepared while the last one was finished
     /// ([`Slam::track_ahead`]).
     ahead: Option<Ahead>,
@@ -904,6 +907,7 @@ impl Slam {
             gpu: None,
             target_cache: target_cache::TargetCache::new(reuse_tol as f32),
             corr_scratch: Vec::new(),
+            ba_workspace: Default::default(),
             ahead: None,
             target_reuse: target_cache::ReuseCount::default(),
             track_reuse: target_cache::ReuseCount::default(),
@@ -980,7 +984,13 @@ impl Slam {
     ) -> Result<ba::BaReport, SlamError> {
         Ok(match &self.gpu {
             Some(ctx) => ba::gpu::solve_with(ctx, problem, config, ba::gpu::Reduction::Auto)?,
-            None => ba::solve(problem, config)?,
+            None => {
+                let mut lin = self
+                    .ba_workspace
+                    .lock()
+                    .unwrap_or_else(std::sync::PoisonError::into_inner);
+                ba::cpu::solve_with(problem, config, &mut lin)?
+            }
         })
     }
 
@@ -1172,12 +1182,19 @@ impl Slam {
 
     /// Bytes the keyframes hold (images, features, depths), plus the frames waiting for the
     /// refill (at most [`SystemTuning::refill_max_pending`]) and the operator outputs kept for
-    /// reuse (the edges among the unfrozen keyframes) and the correlation buffer kept between calls. Only the
+    /// reuse (the edges among the unfrozen keyframes), the correlation buffer and the BA's
+    /// linearisation buffers kept between calls. Only the
     /// newest `video.buffer` keyframes keep images and features, so this grows by a few KiB
     /// per keyframe beyond the buffer (pose, depths and a thumbnail for the point cloud).
     pub fn memory_bytes(&self) -> usize {
         self.target_cache.memory_bytes()
-            + self.corr_scratch.capacity() * std::mem::size_of::<f32>()
+            // The correlation buffer's touched part: it reserves room for the largest buffer
+            // kept, but pages beyond its length were never written, so they hold no memory.
+            + self.corr_scratch.len() * std::mem::size_of::<f32>()
+            + self
+                .ba_workspace
+                .lock()
+                .map_or(0, |lin| lin.capacity_bytes())
             + self
                 .keyframes
                 .iter()
