@@ -1022,6 +1022,16 @@ impl Slam {
         reuse_tol_cells(&self.tuning, self.mode)
     }
 
+    /// The correlation's view of `maps` (one per frame, in order), borrowed, not copied.
+    fn feature_maps<'a>(&self, maps: &'a [Arc<FeatureMap>]) -> Result<FeatureMaps<'a>, SlamError> {
+        Ok(FeatureMaps::from_frames(
+            maps.iter().map(|f| &f.data[..]).collect(),
+            self.gh,
+            self.gw,
+            self.feature_dim(),
+        )?)
+    }
+
     /// The frontend's update rounds per keyframe ([`SystemTuning::frontend_iters`]).
     fn frontend_iters(&self) -> usize {
         self.tuning.frontend_iters.unwrap_or(match self.mode {
@@ -1711,7 +1721,6 @@ impl Slam {
         let mut pose = predicted;
         let stereo = self.rig.is_some() && data.right.is_some();
         let n_edges = if stereo { 2 } else { 1 };
-        let d = self.feature_dim();
         // Feature maps [kf, frame, (frame right)].
         let mut maps = vec![
             self.keyframes[r].data.features.clone(),
@@ -1720,12 +1729,7 @@ impl Slam {
         if let (true, Some((_, rf))) = (stereo, &data.right) {
             maps.push(rf.clone());
         }
-        let fmaps = FeatureMaps::from_frames(
-            maps.iter().map(|f| &f.data[..]).collect(),
-            self.gh,
-            self.gw,
-            d,
-        )?;
+        let fmaps = self.feature_maps(&maps)?;
         let corr_edges: Vec<CorrEdge> = (0..n_edges).map(|e| CorrEdge::new(0, 1 + e)).collect();
         let mut coords = vec![0.0f32; n_edges * hw * 2];
         let mut valid = vec![false; n_edges * hw];
@@ -1955,7 +1959,6 @@ impl Slam {
     ) -> Result<(), SlamError> {
         let m = end - start;
         let hw = self.gw * self.gh;
-        let d = self.feature_dim();
         let stereo = self.rig.is_some();
         // Local frame slots: keyframe a → a, its right image → m + a.
         let mut edges: Vec<BaEdge> = Vec::new();
@@ -1997,12 +2000,7 @@ impl Slam {
                 maps.push(rf.clone());
             }
         }
-        let fmaps = FeatureMaps::from_frames(
-            maps.iter().map(|f| &f.data[..]).collect(),
-            self.gh,
-            self.gw,
-            d,
-        )?;
+        let fmaps = self.feature_maps(&maps)?;
         let corr_edges: Vec<CorrEdge> = edges
             .iter()
             .map(|e| match e.target_camera {
