@@ -297,6 +297,41 @@ fn tum_rgbd_short_window() {
     );
 }
 
+/// KITTI's camera starts at 1 m per frame, and the first tracked frame has no motion to
+/// predict from: with only the usual 4 tracking rounds it stopped 0.5 m to the side, the
+/// second keyframe 1.8 m off (RPE 0.95 m over these 3 frames); the first frame's rounds now go
+/// on until the pose settles ([`densa::slam::SystemTuning::cold_track_iters`]): 0.06 m.
+#[test]
+fn kitti_first_frames_from_rest() {
+    let Some(root) = common::data_root("kitti_first_frames_from_rest") else {
+        return;
+    };
+    let dir = root.join("kitti_odometry_snippet/KITTI_sequence_2");
+    let mut config = SlamConfig::kitti();
+    config.input.max_frames = Some(3);
+    let probe = densa::io::open_dataset(&dir, densa::io::DatasetFormat::Kitti, &Default::default())
+        .unwrap();
+    let (w, h) = probe.image_size();
+    let ds = densa::io::open_dataset(
+        &dir,
+        densa::io::DatasetFormat::Kitti,
+        &config.input.load_options(w, h),
+    )
+    .unwrap();
+    let out = tempfile::tempdir().unwrap();
+    let options = common::run_options(SlamMode::Stereo, config, out.path(), "cpu");
+    let (s, _) = run_dataset(ds.as_ref(), &options, |_| {}).unwrap();
+    println!("{}", s.to_table());
+    assert_eq!(s.tracked_frames, 3);
+    let a = s.accuracy.unwrap();
+    assert_eq!(a.matched, 3);
+    assert!(
+        a.rpe_trans_rmse_m < 0.2,
+        "KITTI RPE {} m",
+        a.rpe_trans_rmse_m
+    );
+}
+
 /// Memory stays bounded: with a keyframe buffer of 3, a sequence 10x longer adds only the
 /// pose-and-depth remainder of each extra keyframe (and a frame record per frame), never
 /// their images or features.

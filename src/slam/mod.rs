@@ -5,7 +5,8 @@
 //! ## Data flow per input frame
 //! 1. **Features** at 1/`s` resolution ([`crate::features`]), luma at input resolution.
 //! 2. **Tracking** against the newest keyframe `r` (motion-only BA, depths fixed): for
-//!    [`SystemTuning::track_iters`] rounds, reproject `r`'s pixels with the current pose
+//!    [`SystemTuning::track_iters`] rounds ([`SystemTuning::cold_track_iters`] for the first
+//!    frame, which has no motion to predict from), reproject `r`'s pixels with the current pose
 //!    estimate, sample the on-the-fly correlation there, ask the operator for targets and
 //!    weights, and take [`SystemTuning::track_ba_iters`] Gauss–Newton steps. The pose starts
 //!    from a constant-velocity prediction. Stereo adds the edge into the right image.
@@ -188,6 +189,14 @@ pub enum SlamError {
 pub struct SystemTuning {
     /// Update rounds when tracking a frame (default [`DEFAULT_TRACK_ITERS`]).
     pub track_iters: usize,
+    /// Most update rounds when tracking the first frame after the first keyframe, which
+    /// starts from the identity because no motion is known yet (default
+    /// [`DEFAULT_COLD_TRACK_ITERS`]). Past `track_iters` the rounds stop once one moves the
+    /// keyframe's reprojection by at most [`COLD_TRACK_SETTLED_CELLS`] on average. The
+    /// constant-velocity prediction brings every later frame to within a round or two of its
+    /// pose; from rest the flow of a fast camera is many grid cells, and a few rounds can
+    /// stop in a wrong pose that the next frames' prediction and the windows then carry.
+    pub cold_track_iters: usize,
     /// Gauss–Newton steps per tracking round (default [`DEFAULT_TRACK_BA_ITERS`]).
     pub track_ba_iters: usize,
     /// Update rounds of the frontend per new keyframe. Unset (the default), the mode's:
@@ -266,6 +275,15 @@ pub const DEFAULT_HUBER_PX: f64 = 0.1;
 
 /// Default tracking rounds.
 pub const DEFAULT_TRACK_ITERS: usize = 4;
+/// Most tracking rounds of the first frame, with no motion known yet
+/// ([`SystemTuning::cold_track_iters`]); past [`SystemTuning::track_iters`] they stop once a
+/// round moves the reprojection by at most [`COLD_TRACK_SETTLED_CELLS`]. TUM fr1/rpy and
+/// EuRoC settle within the usual 4 rounds (the last moves the reprojection by 2e-5 and 1e-6
+/// cells). KITTI's camera starts at 1 m per frame: after 4 rounds the pose was 0.5 m to the
+/// side and the second keyframe 1.8 m off, which the later windows kept (51 frames: Sim3 ATE
+/// 0.349 m, RPE 0.264 m); the rounds walk it back and settle after 34 rounds, 0.05 m from
+/// the truth (0.143 m, 0.092 m; capping at 12 rounds gave the same figures).
+pub const DEFAULT_COLD_TRACK_ITERS: usize = 40;
 /// Default GN steps per tracking round.
 pub const DEFAULT_TRACK_BA_ITERS: usize = 2;
 /// Default frontend rounds per keyframe.
@@ -408,6 +426,25 @@ fn reproject_keyframe(
     }
 }
 
+/// Mean distance between two reprojections of the same pixels, over the pixels valid in
+/// both (0 when none is).
+fn mean_shift(a: &[f32], a_valid: &[bool], b: &[f32], b_valid: &[bool]) -> f64 {
+    let (mut sum, mut n) = (0.0f64, 0usize);
+    for (k, (va, vb)) in a_valid.iter().zip(b_valid).enumerate() {
+        if *va && *vb {
+            let dx = f64::from(a[2 * k] - b[2 * k]);
+            let dy = f64::from(a[2 * k + 1] - b[2 * k + 1]);
+            sum += (dx * dx + dy * dy).sqrt();
+            n += 1;
+        }
+    }
+    if n == 0 { 0.0 } else { sum / n as f64 }
+}
+
+/// The first frame's tracking ([`SystemTuning::cold_track_iters`]) stops once a round moves
+/// the keyframe's reprojection by at most this much on average, grid cells.
+pub const COLD_TRACK_SETTLED_CELLS: f64 = 0.01;
+
 /// Inverse depth given to pixels without any depth information (1/m).
 const DEFAULT_DISP: f64 = 0.5;
 
@@ -415,6 +452,7 @@ impl Default for SystemTuning {
     fn default() -> Self {
         Self {
             track_iters: DEFAULT_TRACK_ITERS,
+            cold_track_iters: DEFAULT_COLD_TRACK_ITERS,
             track_ba_iters: DEFAULT_TRACK_BA_ITERS,
             frontend_iters: None,
             frontend_window: DEFAULT_FRONTEND_WINDOW,
@@ -1757,12 +1795,35 @@ impl Slam {
             })
             .collect();
         let lookup = self.round_lookup(gpu_corr.as_ref(), &fmaps, &corr_edges);
-        for _ in 0..self.tuning.track_iters {
+        // Only the first keyframe's record so far: no motion is known and `predicted` is
+        // the identity, so the rounds go on past `track_iters` while the pose still moves.
+        let cold = self.records.len() <= 1;
+        let rounds = if cold {
+            self.tuning.cold_track_iters.max(self.tuning.track_iters)
+        } else {
+            self.tuning.track_iters
+        };
+        let mut before: Option<(Vec<f32>, Vec<bool>)> = None;
+        for round in 0..rounds {
             let (c0, c1) = coords.split_at_mut(hw * 2);
             let (v0, v1) = valid.split_at_mut(hw);
             self.reproject(r, &pose, c0, v0);
             if stereo && let Some(rig) = self.rig {
                 self.reproject(r, &(rig * pose), c1, v1);
+            }
+            if cold {
+                if let Some((bc, bv)) = &before {
+                    let shift = mean_shift(bc, bv, c0, v0);
+                    tracing::trace!(
+                        round,
+                        shift,
+                        "first frame: the last round moved the reprojection"
+                    );
+                    if round >= self.tuning.track_iters && shift <= COLD_TRACK_SETTLED_CELLS {
+                        break;
+                    }
+                }
+                before = Some((c0.to_vec(), v0.to_vec()));
             }
             let plan = self.lookup_round(
                 reuse_outputs.then_some(&cache),
