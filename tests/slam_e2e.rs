@@ -264,28 +264,45 @@ fn stereo_without_a_rig_is_an_error() {
     assert!(err.to_string().contains("stereo"), "{err}");
 }
 
-#[test]
-fn tum_rgbd_short_window() {
-    let Some(root) = common::data_root("tum_rgbd_short_window") else {
-        return;
-    };
-    let dir = root.join("tum_rgbd_fr1_rpy");
-    let mut config = SlamConfig::tum();
-    config.input.stride = 1;
-    config.input.max_frames = Some(20);
-    let probe =
-        densa::io::open_dataset(&dir, densa::io::DatasetFormat::Tum, &Default::default()).unwrap();
+/// A CPU run of `mode` on the shared dataset `sub` (under `DENSA_DATA`) with `config`, its
+/// input options applied as `densa run` applies them; None (skipped) without the data.
+fn shared_run(
+    test: &str,
+    sub: &str,
+    format: densa::io::DatasetFormat,
+    mode: SlamMode,
+    config: SlamConfig,
+) -> Option<(densa::slam::output::RunSummary, tempfile::TempDir)> {
+    let dir = common::data_root(test)?.join(sub);
+    let probe = densa::io::open_dataset(&dir, format, &Default::default()).unwrap();
     let (w, h) = probe.image_size();
-    let ds = densa::io::open_dataset(
-        &dir,
-        densa::io::DatasetFormat::Tum,
-        &config.input.load_options(w, h),
-    )
-    .unwrap();
+    let ds = densa::io::open_dataset(&dir, format, &config.input.load_options(w, h)).unwrap();
     let out = tempfile::tempdir().unwrap();
-    let options = common::run_options(SlamMode::Rgbd, config, out.path(), "cpu");
+    let options = common::run_options(mode, config, out.path(), "cpu");
     let (s, _) = run_dataset(ds.as_ref(), &options, |_| {}).unwrap();
     println!("{}", s.to_table());
+    Some((s, out))
+}
+
+/// The TUM preset at `--stride 1` on the first `frames` frames.
+fn tum_config(frames: usize) -> SlamConfig {
+    let mut config = SlamConfig::tum();
+    config.input.stride = 1;
+    config.input.max_frames = Some(frames);
+    config
+}
+
+#[test]
+fn tum_rgbd_short_window() {
+    let Some((s, _)) = shared_run(
+        "tum_rgbd_short_window",
+        "tum_rgbd_fr1_rpy",
+        densa::io::DatasetFormat::Tum,
+        SlamMode::Rgbd,
+        tum_config(20),
+    ) else {
+        return;
+    };
     assert_eq!(s.frames, 20);
     assert_eq!(s.tracked_frames, 20);
     let a = s.accuracy.unwrap();
@@ -297,31 +314,81 @@ fn tum_rgbd_short_window() {
     );
 }
 
+/// Mono on the same window (Sim3). Measured: 4.5 mm, 0.76° (orientation-aligned); the
+/// camera mostly rotates here, so the rotation error is what a failed tracker would show.
+#[test]
+fn tum_mono_short_window() {
+    let Some((s, _)) = shared_run(
+        "tum_mono_short_window",
+        "tum_rgbd_fr1_rpy",
+        densa::io::DatasetFormat::Tum,
+        SlamMode::Mono,
+        tum_config(20),
+    ) else {
+        return;
+    };
+    assert_eq!(s.tracked_frames, 20);
+    let a = s.accuracy.unwrap();
+    assert_eq!(a.alignment, densa::eval::Alignment::Sim3);
+    assert_eq!(a.matched, 20);
+    assert!(a.ate_rmse_m < 0.015, "TUM mono ATE {} m", a.ate_rmse_m);
+    assert!(
+        a.rotation_rmse_deg_orientation_aligned < 1.5,
+        "TUM mono rotation {} deg",
+        a.rotation_rmse_deg_orientation_aligned
+    );
+}
+
+/// The EuRoC drone sits still: the estimate must not drift (the 2 cm), and its
+/// orientation must stay put too. Measured on 20 frames: 0.6 mm ATE.
+#[test]
+fn euroc_static_stereo_does_not_drift() {
+    let mut config = SlamConfig::euroc();
+    config.input.max_frames = Some(20);
+    let Some((s, out)) = shared_run(
+        "euroc_static_stereo_does_not_drift",
+        "euroc_v1_01_easy_micro",
+        densa::io::DatasetFormat::Euroc,
+        SlamMode::Stereo,
+        config,
+    ) else {
+        return;
+    };
+    assert_eq!(s.tracked_frames, 20);
+    let traj = densa::trajectory::Trajectory::read_tum(&out.path().join("trajectory.tum")).unwrap();
+    let first = traj.world_from_cam[0];
+    let drift = traj
+        .world_from_cam
+        .iter()
+        .map(|p| (p.translation - first.translation).length())
+        .fold(0.0, f64::max);
+    assert!(drift < 0.02, "EuRoC static drift {drift} m");
+    let a = s.accuracy.unwrap();
+    assert!(a.ate_rmse_m < 0.005, "EuRoC ATE {} m", a.ate_rmse_m);
+    assert!(
+        a.rotation_rmse_deg_orientation_aligned < 0.5,
+        "EuRoC rotation {} deg",
+        a.rotation_rmse_deg_orientation_aligned
+    );
+}
+
 /// KITTI's camera starts at 1 m per frame, and the first tracked frame has no motion to
 /// predict from: with only the usual 4 tracking rounds it stopped 0.5 m to the side, the
 /// second keyframe 1.8 m off (RPE 0.95 m over these 3 frames); the first frame's rounds now go
 /// on until the pose settles ([`densa::slam::SystemTuning::cold_track_iters`]): 0.06 m.
 #[test]
 fn kitti_first_frames_from_rest() {
-    let Some(root) = common::data_root("kitti_first_frames_from_rest") else {
-        return;
-    };
-    let dir = root.join("kitti_odometry_snippet/KITTI_sequence_2");
     let mut config = SlamConfig::kitti();
     config.input.max_frames = Some(3);
-    let probe = densa::io::open_dataset(&dir, densa::io::DatasetFormat::Kitti, &Default::default())
-        .unwrap();
-    let (w, h) = probe.image_size();
-    let ds = densa::io::open_dataset(
-        &dir,
+    let Some((s, _)) = shared_run(
+        "kitti_first_frames_from_rest",
+        "kitti_odometry_snippet/KITTI_sequence_2",
         densa::io::DatasetFormat::Kitti,
-        &config.input.load_options(w, h),
-    )
-    .unwrap();
-    let out = tempfile::tempdir().unwrap();
-    let options = common::run_options(SlamMode::Stereo, config, out.path(), "cpu");
-    let (s, _) = run_dataset(ds.as_ref(), &options, |_| {}).unwrap();
-    println!("{}", s.to_table());
+        SlamMode::Stereo,
+        config,
+    ) else {
+        return;
+    };
     assert_eq!(s.tracked_frames, 3);
     let a = s.accuracy.unwrap();
     assert_eq!(a.matched, 3);
