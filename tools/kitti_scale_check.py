@@ -7,7 +7,8 @@ baseline (0.5372 m), and none uses densa:
    translation this gives over the ground-truth translation between the two poses.
 2. Camera height: a RANSAC plane through the SGBM points of the road ahead (rows 260-375,
    columns 350-899). KITTI's cameras are mounted 1.65 m above the road (Geiger et al., the
-   setup page); a baseline 12-14 % too large would put the road about 1.45 m down.
+   setup page); depths shrunk by the 12 % that would make the poses right would put the
+   road about 1.47 m down.
 3. The PnP steps chained into a trajectory of all 51 frames: ATE against the ground truth with
    SE3 and Sim3 alignment (Umeyama, as evo does), and the Sim3 scale. With `--est FILE` (a
    TUM trajectory, e.g. densa's trajectory.tum), the same for that trajectory, and its ATE
