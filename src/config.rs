@@ -46,9 +46,6 @@ pub const DROID_CROP_MULTIPLE: u32 = 8;
 pub const DENSA_RGBD_ALPHA: f64 = 10.0;
 /// Keyframe buffer capacity (`--buffer 512` in `demo.py`, `test_tum.py`, `test_euroc.py`).
 pub const DROID_BUFFER: usize = 512;
-/// densa's KITTI keyframe buffer: sequence 00 has 4541 frames, and at 10 Hz with fast motion a
-/// large share of them become keyframes.
-pub const KITTI_BUFFER: usize = 2048;
 /// Smallest accepted warm-up: the keyframe test compares keyframes `t1 − 3` and `t1 − 2`.
 pub const MIN_WARMUP: usize = 3;
 /// Largest accepted keyframe buffer.
@@ -370,6 +367,12 @@ pub struct BackendConfig {
     /// (TUM fr1/rpy rgbd 41.6 → 39.4 mm, mono 31.7 → 33.7 mm, KITTI stereo 1.15 → 1.83 m);
     /// the learned operator is where DROID uses them.
     pub proximity: bool,
+    /// Keyframes between the periodic global passes during a run (each over the keyframes
+    /// still in the buffer, like the final one). Unset (the default): half of `video.buffer`,
+    /// so that every keyframe takes part in a global pass before it leaves the buffer and is
+    /// frozen, and the passes cost at most about twice the final pass's work per keyframe. `0`
+    /// runs the backend at the end only, as DROID-SLAM's `demo.py` does.
+    pub every: Option<usize>,
 }
 
 impl Default for BackendConfig {
@@ -382,7 +385,16 @@ impl Default for BackendConfig {
             steps_second: 12,
             max_factors_per_keyframe: 16,
             proximity: false,
+            every: None,
         }
+    }
+}
+
+impl BackendConfig {
+    /// Keyframes between periodic global passes for a keyframe buffer of `buffer`
+    /// ([`Self::every`]); 0 means none.
+    pub fn period(&self, buffer: usize) -> usize {
+        self.every.unwrap_or((buffer / 2).max(1))
     }
 }
 
@@ -637,15 +649,14 @@ impl SlamConfig {
 
     /// KITTI odometry: densa's preset (DROID-SLAM has no KITTI script). `demo.py` thresholds;
     /// the 1241 x 376 images go through `demo.py`'s area rule ([`DROID_DEMO_AREA_PX`], about
-    /// 805 x 243, trimmed to 800 x 240); every frame (10 Hz with fast forward motion); a
-    /// keyframe buffer of [`KITTI_BUFFER`] because KITTI sequences run to thousands of frames.
+    /// 805 x 243, trimmed to 800 x 240); every frame (10 Hz with fast forward motion); the
+    /// default keyframe buffer of [`DROID_BUFFER`]. (Until the eleventh session it was 2048,
+    /// because most KITTI frames become keyframes; but a KITTI keyframe holds 6.2 MB (the
+    /// snippet: 287 MB for 46), so 2048 of them would hold 12.7 GB, and the global pass's dense
+    /// reduced solve grows with the cube of its keyframes: 0.6 s per step at 512 and 2.9 s at
+    /// 1024, 75 and 301 MB for the matrix.)
     pub fn kitti() -> Self {
-        Self {
-            video: VideoConfig {
-                buffer: KITTI_BUFFER,
-            },
-            ..Self::default()
-        }
+        Self::default()
     }
 
     /// The default configuration overlaid with TOML text (see the module docs).
@@ -819,6 +830,7 @@ fn key_reference() -> Result<toml::Table, ConfigError> {
     r.input.max_frames = Some(1);
     r.system.frontend_iters = Some(crate::slam::DEFAULT_FRONTEND_ITERS);
     r.system.reuse_tol_cells = Some(crate::slam::DEFAULT_REUSE_TOL_CELLS);
+    r.backend.every = Some(1);
     to_table(&r)
 }
 

@@ -149,6 +149,49 @@ fn backend_proximity_edges_are_added_and_keep_accuracy() {
     assert_eq!(s.backend_proximity_edges, 0);
 }
 
+/// The backend also runs during the run, every `backend.every` keyframes (default half the
+/// keyframe buffer), over the keyframes still in the buffer: with a small buffer, keyframes
+/// leave it (frozen) long before the final pass, so only the periodic passes refine them
+/// globally.
+#[test]
+fn periodic_global_passes_run_during_the_run() {
+    let small_buffer = |c: &mut SlamConfig, every: Option<usize>| {
+        c.filter.thresh_px = 0.5;
+        c.video.buffer = 6;
+        c.backend.every = every;
+    };
+    let (periodic, d1) = sim_run_with(SlamMode::Rgbd, 48, |c| small_buffer(c, None));
+    let (end_only, d2) = sim_run_with(SlamMode::Rgbd, 48, |c| small_buffer(c, Some(0)));
+    let (a, b) = (periodic.accuracy.unwrap(), end_only.accuracy.unwrap());
+    println!(
+        "{} keyframes; passes {} / {}; ATE {:.5} / {:.5} m; backend {:.3} / {:.3} s",
+        periodic.keyframes,
+        periodic.backend_passes,
+        end_only.backend_passes,
+        a.ate_rmse_m,
+        b.ate_rmse_m,
+        periodic.stages.backend,
+        end_only.stages.backend
+    );
+    assert!(
+        periodic.keyframes >= 10,
+        "only {} keyframes",
+        periodic.keyframes
+    );
+    // Every 3 keyframes (half the buffer of 6), and the final pass.
+    assert_eq!(periodic.backend_passes, periodic.keyframes / 3 + 1);
+    assert_eq!(end_only.backend_passes, 1);
+    assert!(a.ate_rmse_m < 0.01, "rgbd sim ATE {} m", a.ate_rmse_m);
+    // The passes moved keyframes that the final pass no longer reaches.
+    let read =
+        |d: &tempfile::TempDir| std::fs::read_to_string(d.path().join("keyframes.tum")).unwrap();
+    assert_ne!(read(&d1), read(&d2), "the periodic passes changed nothing");
+    // The default buffer (512) is far longer than these sequences: the end only.
+    let (s, _d3) = sim_run_with(SlamMode::Rgbd, 12, |c| c.filter.thresh_px = 0.5);
+    assert!(s.keyframes >= 2);
+    assert_eq!(s.backend_passes, 1);
+}
+
 #[test]
 fn runs_are_deterministic() {
     let (_, a) = sim_run(SlamMode::Rgbd, 12);

@@ -393,14 +393,29 @@ fn frontend_rounds_are_unset_by_default_and_a_toml_value_round_trips() {
 }
 
 #[test]
-fn reuse_tolerance_is_unset_by_default_and_a_toml_value_round_trips() {
+fn optional_settings_are_unset_by_default_and_toml_values_round_trip() {
     // Unset: each mode takes its own default (`Slam` reuses over 0.1 cells in rgbd, 0.05
-    // elsewhere).
-    assert_eq!(SlamConfig::tum().system.reuse_tol_cells, None);
-    let c = SlamConfig::from_toml_str("[system]\nreuse_tol_cells = 0.02\n", Preset::Tum).unwrap();
-    assert_eq!(c.system.reuse_tol_cells, Some(0.02));
-    let text = c.to_toml_string().unwrap();
-    assert_eq!(SlamConfig::from_toml_str(&text, Preset::Droid).unwrap(), c);
+    // elsewhere), and the backend's period is half the keyframe buffer.
+    let tum = SlamConfig::tum();
+    assert_eq!(tum.system.reuse_tol_cells, None);
+    assert_eq!(tum.backend.every, None);
+    assert_eq!(tum.backend.period(tum.video.buffer), 256);
+    assert_eq!(SlamConfig::kitti().backend.period(1024), 512);
+    assert_eq!(tum.backend.period(1), 1);
+    for (text, check) in [
+        (
+            "[system]\nreuse_tol_cells = 0.02\n",
+            (|c: &SlamConfig| c.system.reuse_tol_cells == Some(0.02)) as fn(&SlamConfig) -> bool,
+        ),
+        ("[backend]\nevery = 0\n", |c| {
+            c.backend.every == Some(0) && c.backend.period(512) == 0
+        }),
+    ] {
+        let c = SlamConfig::from_toml_str(text, Preset::Tum).unwrap();
+        assert!(check(&c), "{text}");
+        let back = c.to_toml_string().unwrap();
+        assert_eq!(SlamConfig::from_toml_str(&back, Preset::Droid).unwrap(), c);
+    }
 }
 
 #[test]

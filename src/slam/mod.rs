@@ -606,8 +606,10 @@ pub struct SlamResult {
     pub frames: usize,
     /// [`Slam::memory_bytes`] at the end of the run.
     pub memory_bytes: usize,
-    /// Proximity (non-neighbour) edges of the global backend pass.
+    /// Proximity (non-neighbour) edges of the last global backend pass.
     pub backend_proximity_edges: usize,
+    /// Global backend passes run: the periodic ones during the run and the final one.
+    pub backend_passes: usize,
     /// The depth prior's models and per-keyframe scale fits (prior mode).
     pub prior: Option<crate::prior::PriorSummary>,
     /// The rolling-shutter readout the frames were rectified for (seconds over the delivered
@@ -655,6 +657,10 @@ pub struct Slam {
     prior: Option<crate::prior::DepthPrior>,
     /// Proximity edges the last backend pass added.
     backend_proximity_edges: usize,
+    /// Global passes run so far ([`Self::global_pass`]).
+    backend_passes: usize,
+    /// Keyframes there were at the last global pass.
+    keyframes_at_last_pass: usize,
     /// The GPU backend: every BA and on-the-fly correlation lookup runs there when set
     /// ([`Slam::set_gpu`]); `None` is the CPU backend.
     gpu: Option<Arc<GpuContext>>,
@@ -941,6 +947,8 @@ impl Slam {
             stages: StageSecs::default(),
             stopped: None,
             backend_proximity_edges: 0,
+            backend_passes: 0,
+            keyframes_at_last_pass: 0,
             prior: None,
             gpu: None,
             target_cache: target_cache::TargetCache::new(reuse_tol as f32),
@@ -1573,7 +1581,11 @@ impl Slam {
             let t = Instant::now();
             self.frontend()?;
             self.stages.frontend += secs_since(t);
-            // The newest keyframe moved in the frontend: continue from there.
+            let period = self.config.backend.period(self.config.video.buffer);
+            if period > 0 && self.keyframes.len() - self.keyframes_at_last_pass >= period {
+                self.global_pass()?;
+            }
+            // The newest keyframe moved in the frontend (and the pass): continue from there.
             self.last_cam_from_world = Some(self.keyframes[k].cam_from_world);
             self.refill_pending()?;
         } else {
@@ -2333,7 +2345,11 @@ impl Slam {
     }
 
     /// Runs the backend and returns every frame's pose, the keyframes and the point cloud.
-    pub fn finish(mut self) -> Result<SlamResult, SlamError> {
+    /// One global pass: BA over every keyframe still in the buffer (the first of them fixed),
+    /// neighbourhood edges of `backend.radius` plus the proximity edges when enabled, with
+    /// [`SystemTuning::backend_iters`] update rounds. At the end of the run, and every
+    /// [`crate::config::BackendConfig::period`] keyframes during it.
+    fn global_pass(&mut self) -> Result<(), SlamError> {
         let t = Instant::now();
         let n = self.keyframes.len();
         let first_active = self.keyframes.iter().take_while(|k| k.frozen).count();
@@ -2343,11 +2359,12 @@ impl Slam {
             } else {
                 Vec::new()
             };
-            tracing::debug!(edges = proximity.len(), "backend proximity edges");
             tracing::debug!(
-                edges = self.target_cache.len(),
-                bytes = self.target_cache.memory_bytes(),
-                "operator outputs kept for reuse"
+                keyframes = n - first_active,
+                proximity_edges = proximity.len(),
+                cached_edges = self.target_cache.len(),
+                cached_bytes = self.target_cache.memory_bytes(),
+                "global pass"
             );
             self.backend_proximity_edges = proximity.len();
             self.window_ba_with(
@@ -2358,8 +2375,15 @@ impl Slam {
                 1,
                 self.tuning.backend_iters,
             )?;
+            self.backend_passes += 1;
         }
+        self.keyframes_at_last_pass = n;
         self.stages.backend += secs_since(t);
+        Ok(())
+    }
+
+    pub fn finish(mut self) -> Result<SlamResult, SlamError> {
+        self.global_pass()?;
         self.refill_pending()?;
         let mut trajectory = Trajectory::new();
         let mut lost_frames = Vec::new();
@@ -2385,6 +2409,7 @@ impl Slam {
             prior: self.prior.as_ref().map(crate::prior::DepthPrior::summary),
             memory_bytes,
             backend_proximity_edges: self.backend_proximity_edges,
+            backend_passes: self.backend_passes,
             frames: self.records.len(),
             trajectory,
             keyframes,

@@ -46,6 +46,8 @@ pub struct RunSummary {
     pub keyframes: usize,
     /// Proximity (non-neighbour) edges of the global backend pass.
     pub backend_proximity_edges: usize,
+    /// Global backend passes: the periodic ones (`backend.every`) and the final one.
+    pub backend_passes: usize,
     /// Frames tracked (not lost).
     pub tracked_frames: usize,
     /// Input indices of frames whose tracking was lost.
@@ -306,6 +308,7 @@ pub fn run_dataset(
         frames: result.frames,
         keyframes: result.keyframes.len(),
         backend_proximity_edges: result.backend_proximity_edges,
+        backend_passes: result.backend_passes,
         tracked_frames: result.frames - result.lost_frames.len(),
         lost_frames: result.lost_frames.clone(),
         partial: stop_reason.is_some(),
