@@ -652,9 +652,8 @@ impl SlamConfig {
     /// 805 x 243, trimmed to 800 x 240); every frame (10 Hz with fast forward motion); the
     /// default keyframe buffer of [`DROID_BUFFER`]. (Until the eleventh session it was 2048,
     /// because most KITTI frames become keyframes; but a KITTI keyframe holds 6.2 MB (the
-    /// snippet: 287 MB for 46), so 2048 of them would hold 12.7 GB, and the global pass's dense
-    /// reduced solve grows with the cube of its keyframes: 0.6 s per step at 512 and 2.9 s at
-    /// 1024, 75 and 301 MB for the matrix.)
+    /// snippet: 287 MB for 46), so 2048 of them would hold 12.7 GB, and a global pass over
+    /// them assembles a 1.2 GB reduced matrix.)
     pub fn kitti() -> Self {
         Self::default()
     }

@@ -395,7 +395,8 @@ pub fn reduce(problem: &DbaProblem, config: &BaConfig, lin: &Linearization) -> R
     }
 }
 
-/// Solves `S x = rhs` (row-major `n x n`) by Cholesky in f64 with faer.
+/// Solves `S x = rhs` (row-major `n x n`) by Cholesky in f64 with faer: the dense
+/// factorisation, or the sparse one for large sparse systems ([`SPARSE_SOLVE_MIN_DIM`]).
 pub fn cholesky_solve(s: &[f64], rhs: &[f64]) -> Result<Vec<f64>, StepFailure> {
     let n = rhs.len();
     if n == 0 {
@@ -404,20 +405,85 @@ pub fn cholesky_solve(s: &[f64], rhs: &[f64]) -> Result<Vec<f64>, StepFailure> {
     if !s.iter().chain(rhs).all(|v| v.is_finite()) {
         return Err(StepFailure::NonFinite);
     }
-    let a = Mat::<f64>::from_fn(n, n, |r, c| s[r * n + c]);
-    let b = Mat::<f64>::from_fn(n, 1, |r, _| rhs[r]);
-    let llt = a.llt(Side::Lower).map_err(|e| match e {
-        faer::linalg::solvers::LltError::NonPositivePivot { index } => {
-            StepFailure::NotPositiveDefinite { pivot: index }
+    let sparse = match sparse_lower(s, n) {
+        Some(lower) => sparse_cholesky_solve(n, &lower, rhs)?,
+        None => None,
+    };
+    let out = match sparse {
+        Some(x) => x,
+        None => {
+            let a = Mat::<f64>::from_fn(n, n, |r, c| s[r * n + c]);
+            let b = Mat::<f64>::from_fn(n, 1, |r, _| rhs[r]);
+            let llt = a.llt(Side::Lower).map_err(|e| match e {
+                faer::linalg::solvers::LltError::NonPositivePivot { index } => {
+                    StepFailure::NotPositiveDefinite { pivot: index }
+                }
+            })?;
+            let x = llt.solve(&b);
+            (0..n).map(|r| x[(r, 0)]).collect()
         }
-    })?;
-    let x = llt.solve(&b);
-    let out: Vec<f64> = (0..n).map(|r| x[(r, 0)]).collect();
+    };
     if out.iter().all(|v| v.is_finite()) {
         Ok(out)
     } else {
         Err(StepFailure::NonFinite)
     }
+}
+
+/// Reduced systems of at least this many unknowns (128 free poses) go to faer's sparse
+/// Cholesky when they are sparse enough ([`SPARSE_SOLVE_MAX_FILL`]). A global pass over many
+/// keyframes with neighbourhood edges couples each pose only with its neighbours' (a band),
+/// and the dense factorisation grows with the cube of the poses (measured: 0.05 s at 178
+/// poses, 0.6 s at 512, 2.9 s at 1024). Below it the dense one is used (every frontend window
+/// and the shared-data runs' global passes, which keep their bits).
+pub const SPARSE_SOLVE_MIN_DIM: usize = 6 * 128;
+/// Largest share of non-zero entries in the lower triangle for the sparse solve.
+pub const SPARSE_SOLVE_MAX_FILL: f64 = 0.2;
+
+/// The non-zero entries of the lower triangle of the row-major `n x n` matrix `s`, when
+/// [`cholesky_solve`] should take the sparse path.
+fn sparse_lower(s: &[f64], n: usize) -> Option<Vec<faer::sparse::Triplet<usize, usize, f64>>> {
+    if n < SPARSE_SOLVE_MIN_DIM {
+        return None;
+    }
+    let budget = (SPARSE_SOLVE_MAX_FILL * (n * (n + 1) / 2) as f64) as usize;
+    let mut lower = Vec::new();
+    for r in 0..n {
+        for (c, &v) in s[r * n..r * n + r + 1].iter().enumerate() {
+            if v != 0.0 {
+                lower.push(faer::sparse::Triplet::new(r, c, v));
+            }
+        }
+        if lower.len() > budget {
+            return None;
+        }
+    }
+    Some(lower)
+}
+
+/// `S x = rhs` with faer's sparse Cholesky (a fill-reducing ordering, then a supernodal or
+/// simplicial factorisation) of the lower-triangle entries `lower`. A failed pivot is
+/// reported at its index in that ordering; `None` when faer could not build the structures
+/// (memory, index overflow), so that the caller falls back to the dense solve.
+fn sparse_cholesky_solve(
+    n: usize,
+    lower: &[faer::sparse::Triplet<usize, usize, f64>],
+    rhs: &[f64],
+) -> Result<Option<Vec<f64>>, StepFailure> {
+    use faer::sparse::linalg::LltError;
+    let Ok(a) = faer::sparse::SparseColMat::<usize, f64>::try_new_from_triplets(n, n, lower) else {
+        return Ok(None);
+    };
+    let llt = match a.sp_cholesky(Side::Lower) {
+        Ok(llt) => llt,
+        Err(LltError::Numeric(
+            faer::linalg::cholesky::llt::factor::LltError::NonPositivePivot { index },
+        )) => return Err(StepFailure::NotPositiveDefinite { pivot: index }),
+        Err(LltError::Generic(_)) => return Ok(None),
+    };
+    let b = Mat::<f64>::from_fn(n, 1, |r, _| rhs[r]);
+    let x = llt.solve(&b);
+    Ok(Some((0..n).map(|r| x[(r, 0)]).collect()))
 }
 
 /// Expands the reduced solution into per-frame pose updates (zero for fixed poses).
@@ -488,5 +554,80 @@ pub fn step(
         Ok(Step { poses, disps })
     } else {
         Err(StepFailure::NonFinite)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A symmetric positive definite matrix with `bw` off-diagonals on each side.
+    fn banded(n: usize, bw: usize, diag: f64) -> Vec<f64> {
+        let mut s = vec![0.0; n * n];
+        for r in 0..n {
+            for c in r.saturating_sub(bw)..(r + bw + 1).min(n) {
+                s[r * n + c] = if r == c {
+                    diag
+                } else {
+                    1.0 / (1.0 + (r as f64 - c as f64).abs()) + 0.01 * ((r + c) % 7) as f64
+                };
+            }
+        }
+        s
+    }
+
+    fn residual(s: &[f64], x: &[f64], b: &[f64]) -> f64 {
+        let n = b.len();
+        let mut worst = 0.0f64;
+        for r in 0..n {
+            let sx: f64 = (0..n).map(|c| s[r * n + c] * x[c]).sum();
+            worst = worst.max((sx - b[r]).abs());
+        }
+        worst
+    }
+
+    #[test]
+    fn large_banded_systems_take_the_sparse_path_and_solve_them() {
+        let n = SPARSE_SOLVE_MIN_DIM + 60;
+        let s = banded(n, 24, 60.0);
+        assert!(sparse_lower(&s, n).is_some(), "a band of 24 is sparse");
+        let b: Vec<f64> = (0..n).map(|i| ((i * 37) % 11) as f64 - 5.0).collect();
+        let x = cholesky_solve(&s, &b).unwrap();
+        assert!(
+            residual(&s, &x, &b) < 1e-9,
+            "residual {}",
+            residual(&s, &x, &b)
+        );
+        // The dense factorisation of the same matrix agrees.
+        let a = Mat::<f64>::from_fn(n, n, |r, c| s[r * n + c]);
+        let dense = a
+            .llt(Side::Lower)
+            .unwrap()
+            .solve(Mat::<f64>::from_fn(n, 1, |r, _| b[r]));
+        let diff = (0..n)
+            .map(|r| (dense[(r, 0)] - x[r]).abs())
+            .fold(0.0, f64::max);
+        assert!(diff < 1e-10, "sparse and dense differ by {diff}");
+        // Smaller or fuller systems stay dense.
+        assert!(
+            sparse_lower(
+                &banded(SPARSE_SOLVE_MIN_DIM - 6, 24, 60.0),
+                SPARSE_SOLVE_MIN_DIM - 6
+            )
+            .is_none()
+        );
+        assert!(sparse_lower(&banded(n, n, 2.0 * n as f64), n).is_none());
+    }
+
+    #[test]
+    fn an_indefinite_sparse_system_is_reported() {
+        let n = SPARSE_SOLVE_MIN_DIM;
+        let mut s = banded(n, 6, 60.0);
+        s[(n / 2) * n + n / 2] = -1.0;
+        let b = vec![1.0; n];
+        assert!(matches!(
+            cholesky_solve(&s, &b),
+            Err(StepFailure::NotPositiveDefinite { .. })
+        ));
     }
 }
