@@ -17,8 +17,9 @@
 //!    keyframes at most `frontend.radius` apart (both directions; plus each keyframe's stereo
 //!    edge), [`SystemTuning::frontend_iters`] update rounds of `ba.iterations` GN steps each.
 //!    The oldest keyframe of the window is fixed (the gauge).
-//! 5. **Backend** at the end: the same over all keyframes (on-the-fly correlation only), the
-//!    first keyframe fixed.
+//! 5. **Backend** at the end, and every `backend.every` keyframes during the run (default half
+//!    the keyframe buffer): the same over all keyframes still in the buffer (on-the-fly
+//!    correlation only), the first of them fixed.
 //! 6. **Every frame's pose**: a non-keyframe's pose is relative to its reference keyframe,
 //!    `cam_from_world = cam_from_ref · ref_from_world`, so it follows the keyframe's refined
 //!    pose. With [`SystemTuning::refill`] (default) `cam_from_ref` is tracked once more when
