@@ -282,6 +282,15 @@ impl Default for MotionFilterConfig {
 }
 
 /// The frontend: local bundle adjustment over a sliding window of keyframes.
+///
+/// **Read by the engine today: `window` and `radius` only.** densa's frontend runs fixed-radius
+/// windows over the newest keyframes ([`crate::slam`]); the other fields hold DROID-SLAM's
+/// values for its warm-up initialisation, redundant-keyframe removal and aged, budgeted edge
+/// graph ([`crate::graph`] implements the graph side), which the engine does not run yet.
+/// Setting them has no effect. (Measured in the eleventh session: with densa's frame distance,
+/// DROID's removal test at `keyframe_thresh_px = 4.0` would drop the second-newest keyframe
+/// after 48 of 51 frontend calls on TUM fr1/rpy rgbd, mean distance 1.62 px; it needs its own
+/// threshold.)
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct FrontendConfig {
@@ -356,9 +365,10 @@ pub struct BackendConfig {
     /// Non-maximum suppression radius (`--backend_nms`): 3 in `demo.py` and `test_tum.py`, 2
     /// in `test_euroc.py`.
     pub nms: usize,
-    /// Update steps of the first global pass at termination (`droid.py`: `backend(7)`).
+    /// Update steps of the first global pass at termination (`droid.py`: `backend(7)`). Not
+    /// read: densa's passes run [`crate::slam::SystemTuning::backend_iters`] rounds.
     pub steps_first: usize,
-    /// Update steps of the second pass (`droid.py`: `backend(12)`).
+    /// Update steps of the second pass (`droid.py`: `backend(12)`). Not read (one pass).
     pub steps_second: usize,
     /// Edge budget per keyframe (`droid_backend.py`: `max_factors = 16 · t`).
     pub max_factors_per_keyframe: usize,
