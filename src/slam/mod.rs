@@ -2345,7 +2345,6 @@ impl Slam {
             .collect())
     }
 
-    /// Runs the backend and returns every frame's pose, the keyframes and the point cloud.
     /// One global pass: BA over every keyframe still in the buffer (the first of them fixed),
     /// neighbourhood edges of `backend.radius` plus the proximity edges when enabled, with
     /// [`SystemTuning::backend_iters`] update rounds. At the end of the run, and every
@@ -2383,6 +2382,8 @@ impl Slam {
         Ok(())
     }
 
+    /// Runs the final global pass and returns every frame's pose, the keyframes and the point
+    /// cloud.
     pub fn finish(mut self) -> Result<SlamResult, SlamError> {
         self.global_pass()?;
         self.refill_pending()?;
