@@ -281,24 +281,44 @@ impl Default for MotionFilterConfig {
     }
 }
 
-/// The frontend: local bundle adjustment over a sliding window of keyframes.
+/// The frontend: local bundle adjustment over the newest keyframes.
 ///
-/// **Read by the engine today: `window` and `radius` only.** densa's frontend runs fixed-radius
-/// windows over the newest keyframes ([`crate::slam`]); the other fields hold DROID-SLAM's
-/// values for its warm-up initialisation, redundant-keyframe removal and aged, budgeted edge
-/// graph ([`crate::graph`] implements the graph side), which the engine does not run yet.
-/// Setting them has no effect. (Measured in the eleventh session: with densa's frame distance,
-/// DROID's removal test at `keyframe_thresh_px = 4.0` would drop the second-newest keyframe
-/// after 48 of 51 frontend calls on TUM fr1/rpy rgbd, mean distance 1.62 px; it needs its own
-/// threshold.)
+/// Two edge sets ([`FrontendEdges`]): the default fixed window (`window`, `radius`, capped by
+/// [`crate::slam::SystemTuning::frontend_window`]), or DROID's factor graph kept from call to
+/// call (`edges = "graph"`: `window`, `radius`, `thresh_px`, `nms`, `max_age`, `max_factors`,
+/// `new_edge_lookback`, `inactive_margin`). DROID's redundant-keyframe test
+/// (`keyframe_thresh_px`) and warm-up pass (`warmup`, `init_iters`, `init_radius`) run with
+/// either. `iters1` and `iters2` are not read: the frontend runs
+/// [`crate::slam::SystemTuning::frontend_iters`] rounds per keyframe, then the test.
+///
+/// The three DROID mechanisms are **off by default**: with the weight-free operator each was
+/// measured to cost accuracy on TUM fr1/rpy (120 frames, `--stride 1`; means over seven
+/// rolling-shutter readouts for rgbd, 28-32 ms, and three for mono, 29-31 ms; the defaults
+/// give 13.7 mm and 28.1 mm there):
+/// - removal at `keyframe_thresh_px` 1.0: nothing removed (same bits); 1.3: 7-11 of 53
+///   keyframes removed, rgbd 16.6 mm, mono 30.3 mm; 1.6: 16-19 removed, 15.3 and 33.9 mm.
+///   densa admits a keyframe on its tracked mean flow (the motion filter's `thresh_px`), so
+///   consecutive keyframes lie about that far apart (TUM: mean frame distance 1.62 px), and
+///   DROID's values (2.25 in `test_tum.py`, 4.0 in `demo.py`) would remove most keyframes;
+/// - warm-up with `init_iters` 8: rgbd 16.0 mm, mono 32.8 mm (8 without the proximity
+///   phase: 15.9 / 29.0 mm; 2: 14.6 / 30.3 mm);
+/// - the graph with DROID's budget (TUM preset: `window` 25, `max_factors` 48): rgbd
+///   16.5 mm, mono 31.9 mm, and the frontend took 3.6x as long (4.71 s against 1.32 s over
+///   60 frames at stride 2); with the window's size (`window` 8, `max_factors` 26): rgbd
+///   18.1 mm, mono 29.3 mm. Retired edges keep the targets they had (DROID's inactive
+///   edges), where the window re-evaluates every edge in every round.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct FrontendConfig {
-    /// Keyframes collected before initialisation (`--warmup`): 8 in `demo.py`, 12 in
+    /// Which edges the frontend's rounds run over ([`FrontendEdges`]).
+    pub edges: FrontendEdges,
+    /// Keyframes collected before the warm-up pass (`--warmup`): 8 in `demo.py`, 12 in
     /// `test_tum.py`, 15 in `test_euroc.py`.
     pub warmup: usize,
-    /// A keyframe closer than this to its predecessor is dropped (`--keyframe_thresh`), 1/8-grid
-    /// pixels: 4.0 in `demo.py`, 2.25 in `test_tum.py`, 3.5 in `test_euroc.py`.
+    /// After the frontend, the second-newest keyframe is removed when its frame distance to
+    /// the one before it is below this (`--keyframe_thresh`), 1/8-grid pixels; 0 (the default)
+    /// disables the test. DROID's values (4.0 in `demo.py`, 2.25 in `test_tum.py`, 3.5 in
+    /// `test_euroc.py`) are for its motion filter; see the type's docs for densa's.
     pub keyframe_thresh_px: f64,
     /// Proximity edges are added below this frame distance (`--frontend_thresh`), 1/8-grid
     /// pixels: 16.0 in `demo.py`, 12.0 in `test_tum.py`, 17.5 in `test_euroc.py`.
@@ -315,11 +335,13 @@ pub struct FrontendConfig {
     pub max_age: u32,
     /// Largest number of active edges (`droid_frontend.py`: `FactorGraph(max_factors=48)`).
     pub max_factors: usize,
-    /// Update iterations before the keyframe test (`droid_frontend.py`: `iters1 = 4`).
+    /// Update iterations before the keyframe test (`droid_frontend.py`: `iters1 = 4`). Not
+    /// read (see the type's docs).
     pub iters1: usize,
-    /// Update iterations after it (`droid_frontend.py`: `iters2 = 2`).
+    /// Update iterations after it (`droid_frontend.py`: `iters2 = 2`). Not read.
     pub iters2: usize,
-    /// Update iterations in each of the two initialisation phases (`droid_frontend.py`: 8).
+    /// Update rounds in each of the warm-up pass's two phases, once `warmup` keyframes exist
+    /// (`droid_frontend.py`: 8); 0 (the default) skips the pass.
     pub init_iters: usize,
     /// Neighbourhood radius of the initial graph (`droid_frontend.py`:
     /// `add_neighborhood_factors(t0, t1, r=3)`).
@@ -332,11 +354,28 @@ pub struct FrontendConfig {
     pub inactive_margin: usize,
 }
 
+/// The frontend's edges.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FrontendEdges {
+    /// A fixed window: every pair at most `radius` apart among the newest `window` keyframes
+    /// (at most [`crate::slam::SystemTuning::frontend_window`]), rebuilt on every call, the
+    /// oldest held fixed.
+    #[default]
+    Window,
+    /// DROID's factor graph, kept from call to call: proximity edges from the newest
+    /// keyframes, ageing and retiring edges within a budget, retired edges kept in the BA at
+    /// their last targets (`max_age`, `max_factors`, `thresh_px`, `nms`,
+    /// `new_edge_lookback`, `inactive_margin`; [`crate::graph`]).
+    Graph,
+}
+
 impl Default for FrontendConfig {
     fn default() -> Self {
         Self {
+            edges: FrontendEdges::default(),
             warmup: 8,
-            keyframe_thresh_px: 4.0,
+            keyframe_thresh_px: 0.0,
             thresh_px: 16.0,
             window: 25,
             radius: 2,
@@ -345,7 +384,7 @@ impl Default for FrontendConfig {
             max_factors: 48,
             iters1: 4,
             iters2: 2,
-            init_iters: 8,
+            init_iters: 0,
             init_radius: 3,
             new_edge_lookback: 5,
             inactive_margin: 3,
@@ -602,7 +641,6 @@ impl SlamConfig {
             filter: MotionFilterConfig { thresh_px: 1.75 },
             frontend: FrontendConfig {
                 warmup: 12,
-                keyframe_thresh_px: 2.25,
                 thresh_px: 12.0,
                 window: 25,
                 radius: 2,
@@ -636,7 +674,6 @@ impl SlamConfig {
             filter: MotionFilterConfig { thresh_px: 2.4 },
             frontend: FrontendConfig {
                 warmup: 15,
-                keyframe_thresh_px: 3.5,
                 thresh_px: 17.5,
                 window: 20,
                 radius: 2,
@@ -747,13 +784,12 @@ impl SlamConfig {
         check_positive("filter.thresh_px", self.filter.thresh_px)?;
         let f = &self.frontend;
         check_min("frontend.warmup", f.warmup, MIN_WARMUP)?;
-        check_positive("frontend.keyframe_thresh_px", f.keyframe_thresh_px)?;
+        check_non_negative("frontend.keyframe_thresh_px", f.keyframe_thresh_px)?;
         check_positive("frontend.thresh_px", f.thresh_px)?;
         check_min("frontend.window", f.window, f.radius + 1)?;
         check_min("frontend.max_age", f.max_age as usize, 1)?;
         check_min("frontend.max_factors", f.max_factors, 1)?;
         check_min("frontend.iters1", f.iters1, 1)?;
-        check_min("frontend.init_iters", f.init_iters, 1)?;
         let b = &self.backend;
         check_positive("backend.thresh_px", b.thresh_px)?;
         check_min("backend.steps_first", b.steps_first, 1)?;

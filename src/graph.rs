@@ -316,6 +316,13 @@ impl<P> FactorGraph<P> {
         n
     }
 
+    /// Drops the inactive edges `remove` selects (for good); returns how many.
+    pub fn rm_inactive(&mut self, remove: impl Fn(&Edge<P>) -> bool) -> usize {
+        let before = self.inactive.len();
+        self.inactive.retain(|e| !remove(e));
+        before - self.inactive.len()
+    }
+
     /// [`FactorGraph::rm_factors`] with one flag per active edge.
     pub fn rm_factors_mask(&mut self, mask: &[bool], store: bool) -> Result<usize, GraphError> {
         if mask.len() != self.active.len() {

@@ -705,3 +705,83 @@ fn reused_operator_outputs_keep_the_accuracy() {
     );
     assert_eq!(reused.tracked_frames, 40);
 }
+
+/// DROID's redundant-keyframe test (`frontend.keyframe_thresh_px`, off by default): with a
+/// low motion threshold many keyframes are admitted, the test removes some, and every frame
+/// still gets a pose at the accuracy of the run without removal. With the frontend's factor
+/// graph and a small keyframe buffer the removal meets edge re-indexing and freezing too.
+#[test]
+fn redundant_keyframes_are_removed_and_their_frames_keep_poses() {
+    let tweak = |c: &mut SlamConfig| {
+        c.filter.thresh_px = 0.5;
+        c.frontend.keyframe_thresh_px = 0.9;
+    };
+    let (s, dir) = sim_run_with(SlamMode::Rgbd, 40, tweak);
+    let (off, _d) = sim_run_with(SlamMode::Rgbd, 40, |c| c.filter.thresh_px = 0.5);
+    println!("{}", s.to_table());
+    println!(
+        "removed {} keyframes: {} kept (without removal {}); ATE {:.5} / {:.5} m",
+        s.removed_keyframes,
+        s.keyframes,
+        off.keyframes,
+        s.accuracy.as_ref().unwrap().ate_rmse_m,
+        off.accuracy.as_ref().unwrap().ate_rmse_m
+    );
+    check_outputs(dir.path(), 40);
+    assert_eq!(off.removed_keyframes, 0, "off by default");
+    assert!(s.removed_keyframes >= 2, "{} removed", s.removed_keyframes);
+    let kf = densa::Trajectory::read_tum(&dir.path().join("keyframes.tum")).unwrap();
+    assert_eq!(kf.len(), s.keyframes);
+    assert_eq!(s.tracked_frames, 40);
+    let a = s.accuracy.unwrap().ate_rmse_m;
+    assert!(a < 0.01, "rgbd sim ATE {a} m");
+    let (g, gdir) = sim_run_with(SlamMode::Stereo, 40, |c| {
+        tweak(c);
+        c.frontend.edges = densa::config::FrontendEdges::Graph;
+        c.video.buffer = 6;
+    });
+    check_outputs(gdir.path(), 40);
+    assert!(g.removed_keyframes >= 1, "{} removed", g.removed_keyframes);
+    assert!(g.accuracy.unwrap().ate_rmse_m < 0.015);
+}
+
+/// DROID's warm-up pass (`frontend.init_iters` > 0, off by default) runs once, over the first
+/// `frontend.warmup` keyframes, and changes them.
+#[test]
+fn warm_up_pass_runs_once_over_the_first_keyframes() {
+    let low = |c: &mut SlamConfig| c.filter.thresh_px = 0.5;
+    let (on, d1) = sim_run_with(SlamMode::Mono, 30, |c| {
+        low(c);
+        c.frontend.warmup = 5;
+        c.frontend.init_iters = 3;
+    });
+    let (off, d2) = sim_run_with(SlamMode::Mono, 30, low);
+    println!(
+        "warm-up over {:?} keyframes; Sim3 ATE {:.5} / {:.5} m without",
+        on.warm_up_keyframes,
+        on.accuracy.as_ref().unwrap().ate_rmse_m,
+        off.accuracy.as_ref().unwrap().ate_rmse_m
+    );
+    assert_eq!(on.warm_up_keyframes, Some(5));
+    assert_eq!(off.warm_up_keyframes, None);
+    let read =
+        |d: &tempfile::TempDir| std::fs::read_to_string(d.path().join("keyframes.tum")).unwrap();
+    assert_ne!(read(&d1), read(&d2), "the warm-up pass changed nothing");
+    assert!(on.accuracy.unwrap().ate_rmse_m < 0.05);
+}
+
+/// The frontend on DROID's factor graph (`frontend.edges = "graph"`) on every sim modality
+/// with a depth source: as accurate as the window frontend's thresholds ask.
+#[test]
+fn graph_frontend_end_to_end() {
+    for (mode, bound) in [(SlamMode::Rgbd, 0.01), (SlamMode::Stereo, 0.015)] {
+        let (s, dir) = sim_run_with(mode, 40, |c| {
+            c.frontend.edges = densa::config::FrontendEdges::Graph;
+        });
+        println!("{}", s.to_table());
+        check_outputs(dir.path(), 40);
+        assert_eq!(s.tracked_frames, 40);
+        let a = s.accuracy.unwrap().ate_rmse_m;
+        assert!(a < bound, "{mode:?} sim ATE {a} m with the graph frontend");
+    }
+}

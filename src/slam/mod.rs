@@ -16,7 +16,14 @@
 //! 4. **Frontend**: windowed BA over the last `frontend.window` keyframes, edges between
 //!    keyframes at most `frontend.radius` apart (both directions; plus each keyframe's stereo
 //!    edge), [`SystemTuning::frontend_iters`] update rounds of `ba.iterations` GN steps each.
-//!    The oldest keyframe of the window is fixed (the gauge).
+//!    The oldest keyframe of the window is fixed (the gauge). With `frontend.edges = "graph"`
+//!    the rounds run over DROID's factor graph instead, kept from call to call: proximity
+//!    edges from the newest keyframes, edges ageing and retiring within a budget, retired
+//!    edges kept at their last targets ([`Slam::graph_frontend`]). Two more DROID steps are
+//!    available, off by default: the redundant-keyframe test after the rounds
+//!    (`frontend.keyframe_thresh_px`, [`Slam::remove_redundant_keyframe`]) and a warm-up pass
+//!    over the first `frontend.warmup` keyframes (`frontend.init_iters`). All three were
+//!    measured to cost accuracy with the weight-free operator ([`crate::config::FrontendConfig`]).
 //! 5. **Backend** at the end, and every `backend.every` keyframes during the run (default half
 //!    the keyframe buffer): the same over all keyframes still in the buffer (on-the-fly
 //!    correlation only), the first of them fixed.
@@ -96,7 +103,7 @@ pub mod target_cache;
 
 use crate::Trajectory;
 use crate::ba::{self, BaConfig, Camera, DbaProblem, Edge as BaEdge, SensorDepth};
-use crate::config::SlamConfig;
+use crate::config::{FrontendEdges, SlamConfig};
 use crate::corr::{CorrConfig, CpuCorr, Edge as CorrEdge, FeatureMaps};
 use crate::features::{FeatureExtractor, FeatureMap};
 use crate::geometry::{Intrinsics, Se3};
@@ -611,6 +618,12 @@ pub struct SlamResult {
     pub backend_proximity_edges: usize,
     /// Global backend passes run: the periodic ones during the run and the final one.
     pub backend_passes: usize,
+    /// Keyframes the frontend's redundant-keyframe test removed
+    /// (`frontend.keyframe_thresh_px`).
+    pub removed_keyframes: usize,
+    /// The keyframes the warm-up pass ran over (`frontend.init_iters` > 0), `None` when it did
+    /// not run.
+    pub warm_up_keyframes: Option<usize>,
     /// The depth prior's models and per-keyframe scale fits (prior mode).
     pub prior: Option<crate::prior::PriorSummary>,
     /// The rolling-shutter readout the frames were rectified for (seconds over the delivered
@@ -662,6 +675,14 @@ pub struct Slam {
     backend_passes: usize,
     /// Keyframes there were at the last global pass.
     keyframes_at_last_pass: usize,
+    /// Keyframes the redundant-keyframe test removed ([`Self::remove_redundant_keyframe`]).
+    removed_keyframes: usize,
+    /// Whether the warm-up pass ([`Self::warm_up_pass`]) is behind (run or skipped).
+    warmed_up: bool,
+    /// The keyframes the warm-up pass ran over, once it has run.
+    warm_up_keyframes: Option<usize>,
+    /// The frontend's factor graph (`frontend.edges = "graph"`, [`Self::graph_frontend`]).
+    frontend_graph: crate::graph::FactorGraph<EdgeOutputs>,
     /// The GPU backend: every BA and on-the-fly correlation lookup runs there when set
     /// ([`Slam::set_gpu`]); `None` is the CPU backend.
     gpu: Option<Arc<GpuContext>>,
@@ -693,6 +714,30 @@ struct Ahead {
     prepared: Result<(Option<Frame>, FrameData), SlamError>,
     /// Seconds it took (feature work, concurrent with the previous frame's).
     secs: f64,
+}
+
+/// The last targets and weights an update round gave a set of edges, `[E, H, W, 2]` each.
+/// The frontend's factor graph keeps one edge's as its payload (empty before its first
+/// round), which the edge keeps using once it has retired ([`Slam::graph_frontend`]).
+#[derive(Clone, Debug, Default, PartialEq)]
+struct EdgeOutputs {
+    target: Vec<f32>,
+    weight: Vec<f32>,
+}
+
+impl EdgeOutputs {
+    fn memory_bytes(&self) -> usize {
+        (self.target.len() + self.weight.len()) * std::mem::size_of::<f32>()
+    }
+}
+
+/// A retired edge in a BA call ([`Slam::ba_rounds`]): slot-indexed, with the target and
+/// weight it keeps.
+#[derive(Clone, Copy, Debug)]
+struct RetiredEdge<'a> {
+    edge: BaEdge,
+    target: &'a [f32],
+    weight: &'a [f32],
 }
 
 /// The learned operator's feature and context networks.
@@ -950,6 +995,10 @@ impl Slam {
             backend_proximity_edges: 0,
             backend_passes: 0,
             keyframes_at_last_pass: 0,
+            removed_keyframes: 0,
+            warmed_up: false,
+            warm_up_keyframes: None,
+            frontend_graph: crate::graph::FactorGraph::new(),
             prior: None,
             gpu: None,
             target_cache: target_cache::TargetCache::new(reuse_tol as f32),
@@ -1263,6 +1312,13 @@ impl Slam {
                 .map(|(_, d)| d.memory_bytes())
                 .sum::<usize>()
             + self.records.len() * std::mem::size_of::<FrameRecord>()
+            + self
+                .frontend_graph
+                .edges()
+                .iter()
+                .chain(self.frontend_graph.inactive())
+                .map(|e| e.payload.memory_bytes())
+                .sum::<usize>()
     }
 
     /// What [`Prep::prepare`] needs, as the system is now.
@@ -1569,9 +1625,11 @@ impl Slam {
                 color,
             });
             let k = self.keyframes.len() - 1;
-            // Bounded memory: keyframes older than the buffer keep only pose and depths.
-            if let Some(old) = k.checked_sub(self.config.video.buffer) {
-                self.keyframes[old].freeze();
+            // Bounded memory: beyond the buffer's count of active keyframes, the oldest keeps
+            // only its pose and depths (the frozen keyframes are the oldest ones).
+            let first_active = self.keyframes.iter().take_while(|k| k.frozen).count();
+            if k + 1 - first_active > self.config.video.buffer {
+                self.keyframes[first_active].freeze();
             }
             self.records.push(FrameRecord {
                 tstamp_secs: frame.tstamp_secs,
@@ -1581,7 +1639,13 @@ impl Slam {
             });
             let t = Instant::now();
             self.frontend()?;
+            self.remove_redundant_keyframe();
+            if !self.warmed_up && self.keyframes.len() >= self.config.frontend.warmup {
+                self.warmed_up = true;
+                self.warm_up_pass()?;
+            }
             self.stages.frontend += secs_since(t);
+            let k = self.keyframes.len() - 1;
             let period = self.config.backend.period(self.config.video.buffer);
             if period > 0 && self.keyframes.len() - self.keyframes_at_last_pass >= period {
                 self.global_pass()?;
@@ -1985,10 +2049,64 @@ impl Slam {
     }
 
     /// Windowed BA over the last keyframes.
+    /// DROID's redundant-keyframe test, after the frontend (`droid_frontend.py`): when the
+    /// second-newest keyframe `r` lies within `frontend.keyframe_thresh_px` of the one
+    /// before it ([`Self::frame_distance`]), it is removed (0 disables the test). The frames
+    /// tracked against it, its own frame among them, are re-referenced to its predecessor
+    /// `a` at the poses they have now (`cam_from_a = cam_from_r · r_from_a`), and its own
+    /// frame joins those waiting for the refill. Unlike DROID the frontend's rounds all run
+    /// before the test (DROID splits them into `iters1` before and `iters2` after it).
+    /// Returns whether a keyframe was removed.
+    fn remove_redundant_keyframe(&mut self) -> bool {
+        let thresh = self.config.frontend.keyframe_thresh_px;
+        let n = self.keyframes.len();
+        if thresh <= 0.0 || n < 3 {
+            return false;
+        }
+        let (a, r) = (n - 3, n - 2);
+        if self.keyframes[a].frozen || self.keyframes[r].frozen {
+            return false;
+        }
+        let distance = self.frame_distance(a, r);
+        if distance >= thresh {
+            return false;
+        }
+        let r_from_a =
+            self.keyframes[r].cam_from_world * self.keyframes[a].cam_from_world.inverse();
+        let own_record = self.records.iter().position(|rec| rec.reference == r);
+        for rec in &mut self.records {
+            if rec.reference == r {
+                rec.reference = a;
+                rec.cam_from_ref = rec.cam_from_ref * r_from_a;
+            } else if rec.reference > r {
+                rec.reference -= 1;
+            }
+        }
+        let removed = self.keyframes.remove(r);
+        self.frontend_graph.rm_keyframe(r);
+        if r < self.keyframes_at_last_pass {
+            self.keyframes_at_last_pass -= 1;
+        }
+        self.removed_keyframes += 1;
+        if let Some(idx) = own_record
+            && self.tuning.refill
+            && self.tuning.refill_max_pending > 0
+            && self.pending.len() < self.tuning.refill_max_pending
+            && !self.records[idx].lost
+        {
+            self.pending.push_front((idx, removed.data));
+        }
+        tracing::debug!(keyframe = r, distance, "redundant keyframe removed");
+        true
+    }
+
     fn frontend(&mut self) -> Result<(), SlamError> {
         let n = self.keyframes.len();
         if n < 2 && self.rig.is_none() {
             return Ok(());
+        }
+        if self.config.frontend.edges == FrontendEdges::Graph {
+            return self.graph_frontend();
         }
         let window = self
             .config
@@ -2005,6 +2123,114 @@ impl Slam {
             1,
             self.frontend_iters(),
         )
+    }
+
+    /// The frontend on DROID's factor graph (`droid_frontend.py`, `__update`;
+    /// `frontend.edges = "graph"`):
+    /// 1. active edges older than `frontend.max_age` update rounds retire;
+    /// 2. proximity edges from the newest `frontend.new_edge_lookback` keyframes to the last
+    ///    `frontend.window` ones ([`crate::graph::FactorGraph::add_proximity_factors`]: the
+    ///    temporal neighbours within `frontend.radius` + 1 in both directions, then pairs by
+    ///    increasing frame distance below `frontend.thresh_px` with suppression
+    ///    `frontend.nms`), the oldest active edges retiring to keep at most
+    ///    `frontend.max_factors`;
+    /// 3. the rounds: a BA over every keyframe the active edges touch, with the retired edges
+    ///    whose ends are both at least `t0 − frontend.inactive_margin` added at the targets
+    ///    and weights they kept, where `t0` is one past the oldest active edge's source; the
+    ///    keyframes before `t0` are held fixed (DROID's `t0 = ii.min() + 1`).
+    ///
+    /// Each active edge ages by one per round and keeps its last target and weight.
+    fn graph_frontend(&mut self) -> Result<(), SlamError> {
+        let f = self.config.frontend.clone();
+        let n = self.keyframes.len();
+        let first_active = self.keyframes.iter().take_while(|k| k.frozen).count();
+        let mut graph = std::mem::take(&mut self.frontend_graph);
+        graph.retire_older_than(f.max_age);
+        // Keyframes frozen since the last call take no part any more.
+        graph.rm_factors(|e| e.ii < first_active || e.jj < first_active, false);
+        graph.rm_inactive(|e| e.ii < first_active || e.jj < first_active);
+        let t0 = n.saturating_sub(f.new_edge_lookback).max(first_active);
+        let t1 = n.saturating_sub(f.window).max(first_active);
+        let mut params =
+            crate::graph::ProximityParams::new(t0, t1, n, f.radius, f.nms, f.thresh_px);
+        params.max_distance_px = self.config.graph.max_distance_px;
+        params.max_factors = Some(f.max_factors);
+        params.retire_oldest = true;
+        let added = graph.add_proximity_factors(&params, &|i, j| self.frame_distance(i, j));
+        let result = added
+            .map_err(|e| SlamError::Input(format!("frontend graph: {e}")))
+            .and_then(|_| self.graph_rounds(&mut graph, first_active));
+        self.frontend_graph = graph;
+        result
+    }
+
+    /// Step 3 of [`Self::graph_frontend`].
+    fn graph_rounds(
+        &mut self,
+        graph: &mut crate::graph::FactorGraph<EdgeOutputs>,
+        first_active: usize,
+    ) -> Result<(), SlamError> {
+        let margin = self.config.frontend.inactive_margin;
+        let Some(oldest) = graph.edges().iter().map(|e| e.ii).min() else {
+            return Ok(());
+        };
+        let t_fixed = (oldest + 1).max(first_active + 1);
+        let t_min = t_fixed.saturating_sub(margin).max(first_active);
+        // Retired edges can only take part again while both ends are at least `t_min`, which
+        // does not decrease: drop the others and their targets.
+        graph.rm_inactive(|e| e.ii < t_min || e.jj < t_min);
+        let mut kfs: Vec<usize> = graph
+            .edges()
+            .iter()
+            .chain(
+                graph
+                    .inactive()
+                    .iter()
+                    .filter(|e| !e.payload.target.is_empty()),
+            )
+            .flat_map(|e| [e.ii, e.jj])
+            .collect();
+        kfs.sort_unstable();
+        kfs.dedup();
+        let slot = |k: usize| {
+            kfs.binary_search(&k)
+                .expect("edge end in the call's keyframes")
+        };
+        let mut edges: Vec<BaEdge> = graph
+            .edges()
+            .iter()
+            .map(|e| BaEdge::new(slot(e.ii), slot(e.jj)))
+            .collect();
+        if self.rig.is_some() {
+            edges.extend((0..kfs.len()).map(|a| BaEdge::right(a, a)));
+        }
+        let retired: Vec<RetiredEdge<'_>> = graph
+            .inactive()
+            .iter()
+            .filter(|e| !e.payload.target.is_empty())
+            .map(|e| RetiredEdge {
+                edge: BaEdge::new(slot(e.ii), slot(e.jj)),
+                target: &e.payload.target,
+                weight: &e.payload.weight,
+            })
+            .collect();
+        let fixed: Vec<bool> = kfs.iter().map(|&k| k < t_fixed).collect();
+        let rounds = self.frontend_iters();
+        let active = graph.len();
+        let hw = self.gw * self.gh;
+        let out = self.ba_rounds(&kfs, edges, &retired, &fixed, rounds)?;
+        drop(retired);
+        if let Some(out) = out {
+            for (e, (_, _, age, state)) in graph.edges_mut().enumerate().take(active) {
+                *age += rounds as u32;
+                let r = 2 * e * hw..2 * (e + 1) * hw;
+                state.target.clear();
+                state.target.extend_from_slice(&out.target[r.clone()]);
+                state.weight.clear();
+                state.weight.extend_from_slice(&out.weight[r]);
+            }
+        }
+        Ok(())
     }
 
     /// Update rounds over keyframes `start..end` with edges up to `radius` apart; the first
@@ -2032,9 +2258,8 @@ impl Slam {
         rounds: usize,
     ) -> Result<(), SlamError> {
         let m = end - start;
-        let hw = self.gw * self.gh;
         let stereo = self.rig.is_some();
-        // Local frame slots: keyframe a → a, its right image → m + a.
+        // Local frame slots: keyframe start + a → a.
         let mut edges: Vec<BaEdge> = Vec::new();
         for a in 0..m {
             for b in 0..m {
@@ -2057,15 +2282,41 @@ impl Slam {
         }
         edges.sort();
         edges.dedup();
+        let kfs: Vec<usize> = (start..end).collect();
+        let fixed: Vec<bool> = (0..m).map(|a| a < fixed).collect();
+        self.ba_rounds(&kfs, edges, &[], &fixed, rounds)?;
+        Ok(())
+    }
+
+    /// Update rounds of a BA over the keyframes `kfs` (slot `a` is keyframe `kfs[a]`; stereo
+    /// right images take slots `m + a`) with the slot-indexed `edges` (distinct); `fixed[a]`
+    /// holds slot `a`'s pose. Each round reprojects every edge, runs the operator and one BA
+    /// solve. The `retired` edges join every solve with the targets and weights they keep,
+    /// without a lookup or an operator call (DROID's inactive edges). Returns the last
+    /// round's targets and weights of `edges` (`[E, H, W, 2]` each, in their order), `None`
+    /// when there were no edges or no rounds.
+    fn ba_rounds(
+        &mut self,
+        kfs: &[usize],
+        edges: Vec<BaEdge>,
+        retired: &[RetiredEdge<'_>],
+        fixed: &[bool],
+        rounds: usize,
+    ) -> Result<Option<EdgeOutputs>, SlamError> {
+        let m = kfs.len();
+        let hw = self.gw * self.gh;
+        let stereo = self.rig.is_some();
         if edges.is_empty() {
-            return Ok(());
+            return Ok(None);
         }
+        let mut last: Option<EdgeOutputs> = None;
         // Feature maps [left 0..m, (right 0..m)], shared with the keyframes, not copied.
-        let mut maps: Vec<Arc<FeatureMap>> = (start..end)
-            .map(|k| self.keyframes[k].data.features.clone())
+        let mut maps: Vec<Arc<FeatureMap>> = kfs
+            .iter()
+            .map(|&k| self.keyframes[k].data.features.clone())
             .collect();
         if stereo {
-            for k in start..end {
+            for &k in kfs {
                 let Some((_, rf)) = &self.keyframes[k].data.right else {
                     return Err(SlamError::Input(
                         "stereo keyframe without a right image".into(),
@@ -2090,8 +2341,9 @@ impl Slam {
         let mut corr_buffer = self.take_corr_buffer(chunk_edges * hw * c);
         let sensor = if self.has_depth_term() {
             Some(SensorDepth {
-                disps: (start..end)
-                    .flat_map(|k| {
+                disps: kfs
+                    .iter()
+                    .flat_map(|&k| {
                         self.keyframes[k]
                             .data
                             .sensor_disp
@@ -2110,21 +2362,21 @@ impl Slam {
         let keys: Vec<EdgeKey> = edges
             .iter()
             .map(|e| EdgeKey {
-                source_id: self.keyframes[start + e.source].data.frame_id,
-                target_id: self.keyframes[start + e.target].data.frame_id,
+                source_id: self.keyframes[kfs[e.source]].data.frame_id,
+                target_id: self.keyframes[kfs[e.target]].data.frame_id,
                 right: e.target_camera == Camera::Right,
             })
             .collect();
         let reuse_outputs = self.reuses_outputs();
         let lookup = self.round_lookup(gpu_corr.as_ref(), &fmaps, &corr_edges);
-        for _ in 0..rounds {
+        for round in 0..rounds {
             let (keyframes, grid_k, gw, rig) = (&self.keyframes, &self.grid_k, self.gw, self.rig);
             coords
                 .par_chunks_mut(hw * 2)
                 .zip(valid.par_chunks_mut(hw))
                 .zip(edges.par_iter())
                 .for_each(|((cs, vs), edge)| {
-                    let target = keyframes[start + edge.target].cam_from_world;
+                    let target = keyframes[kfs[edge.target]].cam_from_world;
                     let target_pose = match edge.target_camera {
                         Camera::Left => target,
                         Camera::Right => rig.unwrap_or(Se3::IDENTITY) * target,
@@ -2132,7 +2384,7 @@ impl Slam {
                     reproject_keyframe(
                         grid_k,
                         gw,
-                        &keyframes[start + edge.source],
+                        &keyframes[kfs[edge.source]],
                         &target_pose,
                         cs,
                         vs,
@@ -2143,23 +2395,20 @@ impl Slam {
             let images: Vec<EdgeImages> = edges
                 .iter()
                 .map(|e| EdgeImages {
-                    source: &self.keyframes[start + e.source].data.luma,
-                    target: match (
-                        e.target_camera,
-                        &self.keyframes[start + e.target].data.right,
-                    ) {
+                    source: &self.keyframes[kfs[e.source]].data.luma,
+                    target: match (e.target_camera, &self.keyframes[kfs[e.target]].data.right) {
                         (Camera::Right, Some((rl, _))) => rl,
-                        _ => &self.keyframes[start + e.target].data.luma,
+                        _ => &self.keyframes[kfs[e.target]].data.luma,
                     },
                 })
                 .collect();
             let frames: Vec<EdgeFrames> = edges
                 .iter()
                 .map(|e| {
-                    let source = &self.keyframes[start + e.source].data;
+                    let source = &self.keyframes[kfs[e.source]].data;
                     EdgeFrames {
                         source_id: source.frame_id,
-                        target_id: self.keyframes[start + e.target].data.frame_id,
+                        target_id: self.keyframes[kfs[e.target]].data.frame_id,
                         target_right: e.target_camera == Camera::Right,
                         context: source.context.as_ref(),
                     }
@@ -2210,25 +2459,57 @@ impl Slam {
                     }
                 }
             }
+            if !retired.is_empty() {
+                // A keyframe that only retired edges leave takes the round's mean damping.
+                let mean =
+                    out.eta.iter().map(|v| *v as f64).sum::<f64>() / out.eta.len().max(1) as f64;
+                for a in (0..m).filter(|&a| count[a] == 0) {
+                    eta[a * hw..(a + 1) * hw].fill(mean);
+                }
+            }
+            let target: Vec<f32> = coords
+                .iter()
+                .zip(&out.delta)
+                .map(|(c, d)| *c + *d)
+                .collect();
+            // The problem's edges are sorted: the call's and the retired ones, merged.
+            let edge_at = |i: usize| match i.checked_sub(ne) {
+                None => edges[i],
+                Some(r) => retired[r].edge,
+            };
+            let mut order: Vec<usize> = (0..ne + retired.len()).collect();
+            order.sort_by_key(|&i| edge_at(i));
             let mut problem = DbaProblem {
                 intrinsics: self.grid_k,
                 width: self.gw,
                 height: self.gh,
-                cam_from_world: (start..end)
-                    .map(|k| self.keyframes[k].cam_from_world)
-                    .collect(),
-                disps: (start..end)
-                    .flat_map(|k| self.keyframes[k].disp.iter().copied())
-                    .collect(),
-                edges: edges.clone(),
-                targets: coords
+                cam_from_world: kfs
                     .iter()
-                    .zip(&out.delta)
-                    .map(|(c, d)| (*c + *d) as f64)
+                    .map(|&k| self.keyframes[k].cam_from_world)
                     .collect(),
-                weights: out.weight.iter().map(|w| *w as f64).collect(),
+                disps: kfs
+                    .iter()
+                    .flat_map(|&k| self.keyframes[k].disp.iter().copied())
+                    .collect(),
+                edges: order.iter().map(|&i| edge_at(i)).collect(),
+                targets: order
+                    .iter()
+                    .flat_map(|&i| match i.checked_sub(ne) {
+                        None => &target[i * 2 * hw..(i + 1) * 2 * hw],
+                        Some(r) => retired[r].target,
+                    })
+                    .map(|v| *v as f64)
+                    .collect(),
+                weights: order
+                    .iter()
+                    .flat_map(|&i| match i.checked_sub(ne) {
+                        None => &out.weight[i * 2 * hw..(i + 1) * 2 * hw],
+                        Some(r) => retired[r].weight,
+                    })
+                    .map(|v| *v as f64)
+                    .collect(),
                 eta,
-                fixed_poses: (0..m).map(|a| a < fixed).collect(),
+                fixed_poses: fixed.to_vec(),
                 fix_depths: false,
                 pixel_mask: None,
                 sensor: sensor.clone(),
@@ -2238,8 +2519,14 @@ impl Slam {
             if !report.status.is_ok() {
                 tracing::warn!(status = ?report.status, "window BA failed; keeping the last estimate");
             }
-            for a in 0..m {
-                let kf = &mut self.keyframes[start + a];
+            if round + 1 == rounds {
+                last = Some(EdgeOutputs {
+                    target,
+                    weight: out.weight.clone(),
+                });
+            }
+            for (a, &k) in kfs.iter().enumerate() {
+                let kf = &mut self.keyframes[k];
                 kf.cam_from_world = problem.cam_from_world[a];
                 kf.disp
                     .copy_from_slice(&problem.disps[a * hw..(a + 1) * hw]);
@@ -2255,7 +2542,7 @@ impl Slam {
             // still reads only the cells its depth map covered ([`Self::carried_disp`]).
             let all_cells = self.mode == SlamMode::Mono;
             for (e, edge) in edges.iter().enumerate() {
-                let kf = &mut self.keyframes[start + edge.source];
+                let kf = &mut self.keyframes[kfs[edge.source]];
                 for (k, known) in kf.known.iter_mut().enumerate() {
                     if all_cells || out.weight[2 * (e * hw + k)] > self.tuning.confident_weight {
                         *known = true;
@@ -2273,7 +2560,7 @@ impl Slam {
             self.target_cache.retain_between(|id| live.contains(&id));
         }
         self.keep_corr_buffer(corr_buffer);
-        Ok(())
+        Ok(last)
     }
 
     /// Mean induced flow (grid px) of keyframe `i`'s known cells under `j_from_i`; `None`
@@ -2327,22 +2614,63 @@ impl Slam {
     /// each accepted pair are returned; the temporal neighbours are left to the caller.
     fn proximity_pairs(&self, start: usize, end: usize) -> Result<Vec<(usize, usize)>, SlamError> {
         let b = &self.config.backend;
+        let budget = b.max_factors_per_keyframe * (end - start);
+        self.proximity_pairs_with(start, end, b.radius, b.nms, b.thresh_px, budget)
+    }
+
+    /// [`Self::proximity_pairs`] with the rule's parameters given: temporal `radius`,
+    /// suppression `nms`, distance threshold `thresh_px` and at most `budget` edges in all.
+    fn proximity_pairs_with(
+        &self,
+        start: usize,
+        end: usize,
+        radius: usize,
+        nms: usize,
+        thresh_px: f64,
+        budget: usize,
+    ) -> Result<Vec<(usize, usize)>, SlamError> {
         let mut graph: crate::graph::FactorGraph<()> = crate::graph::FactorGraph::new();
-        graph.add_neighborhood_factors(start, end, b.radius);
+        graph.add_neighborhood_factors(start, end, radius);
         let mut params =
-            crate::graph::ProximityParams::new(start, start, end, b.radius, b.nms, b.thresh_px);
+            crate::graph::ProximityParams::new(start, start, end, radius, nms, thresh_px);
         params.max_distance_px = self.config.graph.max_distance_px;
-        params.max_factors = Some(b.max_factors_per_keyframe * (end - start));
+        params.max_factors = Some(budget);
         let distance = |i: usize, j: usize| self.frame_distance(i, j);
         graph
             .add_proximity_factors(&params, &distance)
-            .map_err(|e| SlamError::Input(format!("backend graph: {e}")))?;
+            .map_err(|e| SlamError::Input(format!("proximity graph: {e}")))?;
         Ok(graph
             .edges()
             .iter()
-            .filter(|e| e.ii != e.jj && e.ii.abs_diff(e.jj) > b.radius.max(1))
+            .filter(|e| e.ii != e.jj && e.ii.abs_diff(e.jj) > radius.max(1))
             .map(|e| (e.ii, e.jj))
             .collect())
+    }
+
+    /// DROID's initialisation (`droid_frontend.py`, `__initialize`), once the map holds
+    /// `frontend.warmup` keyframes: `frontend.init_iters` update rounds over all of them with
+    /// neighbourhood edges of `frontend.init_radius`, then as many again with the proximity
+    /// edges below `frontend.thresh_px` added (DROID's `add_proximity_factors(0, 0, rad=2,
+    /// nms=2, thresh=frontend_thresh)`); the first keyframe is held fixed. densa tracks and
+    /// windows every keyframe from the first one on, so this is a joint pass over the start
+    /// of the map rather than its only initialisation. `init_iters = 0` skips it.
+    fn warm_up_pass(&mut self) -> Result<(), SlamError> {
+        let f = self.config.frontend.clone();
+        let n = self.keyframes.len();
+        let first_active = self.keyframes.iter().take_while(|k| k.frozen).count();
+        if f.init_iters == 0 || n - first_active < 2 {
+            return Ok(());
+        }
+        self.warm_up_keyframes = Some(n - first_active);
+        self.window_ba(first_active, n, f.init_radius, 1, f.init_iters)?;
+        let budget = f.max_factors.max(n * (2 * f.init_radius + 1));
+        let proximity = self.proximity_pairs_with(first_active, n, 2, 2, f.thresh_px, budget)?;
+        tracing::debug!(
+            keyframes = n,
+            proximity_edges = proximity.len(),
+            "warm-up pass"
+        );
+        self.window_ba_with(first_active, n, f.init_radius, &proximity, 1, f.init_iters)
     }
 
     /// One global pass: BA over every keyframe still in the buffer (the first of them fixed),
@@ -2412,6 +2740,8 @@ impl Slam {
             memory_bytes,
             backend_proximity_edges: self.backend_proximity_edges,
             backend_passes: self.backend_passes,
+            removed_keyframes: self.removed_keyframes,
+            warm_up_keyframes: self.warm_up_keyframes,
             frames: self.records.len(),
             trajectory,
             keyframes,
@@ -2496,6 +2826,69 @@ mod tests {
         for mode in [SlamMode::Rgbd, SlamMode::Mono] {
             assert_eq!(reuse_tol_cells(&tuning, mode), 0.02);
         }
+    }
+
+    /// The factor-graph frontend over a sim run: its active edges stay within the budget and
+    /// the age limit (retiring at the next call), every edge that has run keeps one target
+    /// and weight per pixel, retired edges accumulate, and removing a keyframe leaves no
+    /// edge pointing past the map.
+    #[test]
+    fn graph_frontend_ages_retires_and_bounds_its_edges() {
+        use crate::io::Dataset;
+        let scene = crate::sim::SimScene::new(&crate::sim::SimConfig {
+            width: 160,
+            height: 120,
+            frames: 40,
+            supersample: false,
+            ..crate::sim::SimConfig::default()
+        })
+        .unwrap();
+        let ds = crate::sim::SimDataset::new(scene, false);
+        let mut config = SlamConfig::default();
+        config.input.resize = crate::config::InputResize::None;
+        config.filter.thresh_px = 0.5;
+        config.frontend.edges = FrontendEdges::Graph;
+        config.frontend.max_factors = 12;
+        config.frontend.max_age = 4;
+        config.frontend.keyframe_thresh_px = 0.7;
+        let mut slam = Slam::new(
+            config,
+            SlamMode::Rgbd,
+            ds.intrinsics(),
+            ds.image_size(),
+            None,
+        )
+        .unwrap();
+        let rounds = slam.frontend_iters() as u32;
+        let hw = slam.gw * slam.gh;
+        let mut retired = 0;
+        for i in 0..ds.len() {
+            slam.track(&ds.frame(i).unwrap()).unwrap();
+            let (g, n) = (&slam.frontend_graph, slam.keyframes.len());
+            assert!(g.len() <= 12, "{} active edges", g.len());
+            for e in g.edges().iter().chain(g.inactive()) {
+                assert!(
+                    e.ii < n && e.jj < n && e.ii != e.jj,
+                    "edge {e:?} of {n} keyframes"
+                );
+                assert!(e.age <= 4 + rounds, "age {}", e.age);
+                if e.age > 0 {
+                    assert_eq!(e.payload.target.len(), 2 * hw);
+                    assert_eq!(e.payload.weight.len(), 2 * hw);
+                }
+            }
+            retired = retired.max(g.inactive().len());
+        }
+        assert!(
+            slam.keyframes.len() >= 5,
+            "{} keyframes, {} removed",
+            slam.keyframes.len(),
+            slam.removed_keyframes
+        );
+        assert!(retired > 0, "no edge retired");
+        assert!(slam.removed_keyframes > 0, "no keyframe removed");
+        let result = slam.finish().unwrap();
+        assert_eq!(result.trajectory.len(), 40);
     }
 
     #[test]

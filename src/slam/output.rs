@@ -48,6 +48,11 @@ pub struct RunSummary {
     pub backend_proximity_edges: usize,
     /// Global backend passes: the periodic ones (`backend.every`) and the final one.
     pub backend_passes: usize,
+    /// Keyframes the frontend's redundant-keyframe test removed (`frontend.keyframe_thresh_px`).
+    pub removed_keyframes: usize,
+    /// The keyframes the frontend's warm-up pass ran over (`frontend.init_iters` > 0), `None`
+    /// when it did not run.
+    pub warm_up_keyframes: Option<usize>,
     /// Frames tracked (not lost).
     pub tracked_frames: usize,
     /// Input indices of frames whose tracking was lost.
@@ -309,6 +314,8 @@ pub fn run_dataset(
         keyframes: result.keyframes.len(),
         backend_proximity_edges: result.backend_proximity_edges,
         backend_passes: result.backend_passes,
+        removed_keyframes: result.removed_keyframes,
+        warm_up_keyframes: result.warm_up_keyframes,
         tracked_frames: result.frames - result.lost_frames.len(),
         lost_frames: result.lost_frames.clone(),
         partial: stop_reason.is_some(),
