@@ -300,13 +300,14 @@ impl Default for MotionFilterConfig {
 ///   densa admits a keyframe on its tracked mean flow (the motion filter's `thresh_px`), so
 ///   consecutive keyframes lie about that far apart (TUM: mean frame distance 1.62 px), and
 ///   DROID's values (2.25 in `test_tum.py`, 4.0 in `demo.py`) would remove most keyframes;
-/// - warm-up with `init_iters` 8: rgbd 16.0 mm, mono 32.8 mm (8 without the proximity
-///   phase: 15.9 / 29.0 mm; 2: 14.6 / 30.3 mm);
+/// - warm-up with `init_iters` 8: rgbd 16.0 mm, mono 32.8 mm (4: 14.4 / 29.7 mm; 2: 14.6 /
+///   30.3 mm; 8 without the proximity phase: 15.9 / 29.0 mm);
 /// - the graph with DROID's budget (TUM preset: `window` 25, `max_factors` 48): rgbd
 ///   16.5 mm, mono 31.9 mm, and the frontend took 3.6x as long (4.71 s against 1.32 s over
 ///   60 frames at stride 2); with the window's size (`window` 8, `max_factors` 26): rgbd
 ///   18.1 mm, mono 29.3 mm. Retired edges keep the targets they had (DROID's inactive
-///   edges), where the window re-evaluates every edge in every round.
+///   edges), where the window re-evaluates every edge in every round; leaving them out (an
+///   experiment) gave 19.8 / 39.4 mm at DROID's budget and 15.5 / 32.4 mm at the window's.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct FrontendConfig {

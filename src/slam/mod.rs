@@ -19,9 +19,9 @@
 //!    The oldest keyframe of the window is fixed (the gauge). With `frontend.edges = "graph"`
 //!    the rounds run over DROID's factor graph instead, kept from call to call: proximity
 //!    edges from the newest keyframes, edges ageing and retiring within a budget, retired
-//!    edges kept at their last targets ([`Slam::graph_frontend`]). Two more DROID steps are
+//!    edges kept at their last targets (`Slam::graph_frontend`). Two more DROID steps are
 //!    available, off by default: the redundant-keyframe test after the rounds
-//!    (`frontend.keyframe_thresh_px`, [`Slam::remove_redundant_keyframe`]) and a warm-up pass
+//!    (`frontend.keyframe_thresh_px`, `Slam::remove_redundant_keyframe`) and a warm-up pass
 //!    over the first `frontend.warmup` keyframes (`frontend.init_iters`). All three were
 //!    measured to cost accuracy with the weight-free operator ([`crate::config::FrontendConfig`]).
 //! 5. **Backend** at the end, and every `backend.every` keyframes during the run (default half
