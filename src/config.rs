@@ -877,6 +877,8 @@ fn key_reference() -> Result<toml::Table, ConfigError> {
     r.system.frontend_iters = Some(crate::slam::DEFAULT_FRONTEND_ITERS);
     r.system.reuse_tol_cells = Some(crate::slam::DEFAULT_REUSE_TOL_CELLS);
     r.backend.every = Some(1);
+    r.update.weights = Some(std::path::PathBuf::from("weights"));
+    r.update.threads = Some(1);
     to_table(&r)
 }
 
@@ -944,14 +946,19 @@ fn overlay(base: SlamConfig, text: &str, file: &str) -> Result<SlamConfig, Confi
         message,
     };
     let table: toml::Table = toml::from_str(text).map_err(|e| parse_err(e.to_string()))?;
-    if let Some(key) = find_unknown_key(&table, &key_reference()?, "") {
-        return Err(ConfigError::UnknownKey {
-            file: file.to_string(),
-            key,
-        });
+    // Types (with line and column) and unknown keys are checked on the text itself (every
+    // section denies unknown fields). Only when it is rejected is the text compared with the
+    // reference table, to name an unknown key by its dotted path: an optional key that
+    // `key_reference` forgets to set then cannot be refused as unknown.
+    if let Err(e) = toml::from_str::<SlamConfig>(text) {
+        if let Some(key) = find_unknown_key(&table, &key_reference()?, "") {
+            return Err(ConfigError::UnknownKey {
+                file: file.to_string(),
+                key,
+            });
+        }
+        return Err(parse_err(e.to_string()));
     }
-    // Types (with line and column) are checked on the text itself.
-    toml::from_str::<SlamConfig>(text).map_err(|e| parse_err(e.to_string()))?;
     let mut merged = to_table(&base)?;
     merge(&mut merged, table, "");
     let config: SlamConfig = merged

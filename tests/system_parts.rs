@@ -410,6 +410,15 @@ fn optional_settings_are_unset_by_default_and_toml_values_round_trip() {
         ("[backend]\nevery = 0\n", |c| {
             c.backend.every == Some(0) && c.backend.period(512) == 0
         }),
+        // The learned operator's settings (these two were refused as unknown keys before
+        // the twelfth session).
+        ("[update]\nweights = \"models/droid\"\nthreads = 2\n", |c| {
+            c.update.weights.as_deref() == Some(std::path::Path::new("models/droid"))
+                && c.update.threads == Some(2)
+        }),
+        ("[input]\nmax_frames = 7\n", |c| {
+            c.input.max_frames == Some(7)
+        }),
     ] {
         let c = SlamConfig::from_toml_str(text, Preset::Tum).unwrap();
         assert!(check(&c), "{text}");
