@@ -447,6 +447,16 @@ fn kitti_first_frames_from_rest() {
 /// their images or features.
 #[test]
 fn keyframe_memory_is_bounded_on_a_longer_sequence() {
+    // The window frontend, and the factor graph, whose retired edges keep their targets.
+    for edges in [
+        densa::config::FrontendEdges::Window,
+        densa::config::FrontendEdges::Graph,
+    ] {
+        keyframe_memory_is_bounded_with(edges);
+    }
+}
+
+fn keyframe_memory_is_bounded_with(edges: densa::config::FrontendEdges) {
     let run = |frames: usize| {
         let ds = common::sim_dataset(
             SimConfig {
@@ -461,6 +471,7 @@ fn keyframe_memory_is_bounded_on_a_longer_sequence() {
         config.video.buffer = 3;
         config.filter.thresh_px = 0.6;
         config.system.backend_iters = 0;
+        config.frontend.edges = edges;
         let dir = tempfile::tempdir().unwrap();
         let options = common::run_options(SlamMode::Rgbd, config, dir.path(), "cpu");
         run_dataset(&ds, &options, |_| {}).unwrap().0
@@ -487,7 +498,7 @@ fn keyframe_memory_is_bounded_on_a_longer_sequence() {
         + (long.keyframes - short.keyframes) * frozen_bytes
         + (long.frames - short.frames) * record_bytes;
     println!(
-        "keyframe memory: {} B after {} frames ({} keyframes), {} B after {} ({} keyframes); peak RSS {:?}",
+        "{edges:?}: keyframe memory: {} B after {} frames ({} keyframes), {} B after {} ({} keyframes); peak RSS {:?}",
         short.keyframe_memory_bytes,
         short.frames,
         short.keyframes,

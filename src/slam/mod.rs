@@ -2146,9 +2146,6 @@ impl Slam {
         let first_active = self.keyframes.iter().take_while(|k| k.frozen).count();
         let mut graph = std::mem::take(&mut self.frontend_graph);
         graph.retire_older_than(f.max_age);
-        // Keyframes frozen since the last call take no part any more.
-        graph.rm_factors(|e| e.ii < first_active || e.jj < first_active, false);
-        graph.rm_inactive(|e| e.ii < first_active || e.jj < first_active);
         let t0 = n.saturating_sub(f.new_edge_lookback).max(first_active);
         let t1 = n.saturating_sub(f.window).max(first_active);
         let mut params =
@@ -2157,6 +2154,11 @@ impl Slam {
         params.max_factors = Some(f.max_factors);
         params.retire_oldest = true;
         let added = graph.add_proximity_factors(&params, &|i, j| self.frame_distance(i, j));
+        // Frozen keyframes take no part any more: the ones frozen since the last call, and
+        // those the new keyframes' temporal neighbours reach (DROID does not clamp them to
+        // the window).
+        graph.rm_factors(|e| e.ii < first_active || e.jj < first_active, false);
+        graph.rm_inactive(|e| e.ii < first_active || e.jj < first_active);
         let result = added
             .map_err(|e| SlamError::Input(format!("frontend graph: {e}")))
             .and_then(|_| self.graph_rounds(&mut graph, first_active));
