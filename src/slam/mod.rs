@@ -2048,7 +2048,6 @@ impl Slam {
         }
     }
 
-    /// Windowed BA over the last keyframes.
     /// DROID's redundant-keyframe test, after the frontend (`droid_frontend.py`): when the
     /// second-newest keyframe `r` lies within `frontend.keyframe_thresh_px` of the one
     /// before it ([`Self::frame_distance`]), it is removed (0 disables the test). The frames
@@ -2100,6 +2099,8 @@ impl Slam {
         true
     }
 
+    /// The frontend's rounds for a new keyframe: windowed BA over the last keyframes, or the
+    /// factor graph's rounds with `frontend.edges = "graph"` ([`Self::graph_frontend`]).
     fn frontend(&mut self) -> Result<(), SlamError> {
         let n = self.keyframes.len();
         if n < 2 && self.rig.is_none() {
