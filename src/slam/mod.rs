@@ -1587,8 +1587,7 @@ impl Slam {
         let rekey;
         let again = match source_frame.rolling_shutter {
             Some(timing)
-                if (is_keyframe
-                    || (self.tuning.refill && self.tuning.refill_max_pending > 0 && !lost))
+                if (is_keyframe || (self.refills() && !lost))
                     && self.tuning.rolling_shutter
                     && self.tuning.rolling_shutter_rekey =>
             {
@@ -1627,7 +1626,7 @@ impl Slam {
             let k = self.keyframes.len() - 1;
             // Bounded memory: beyond the buffer's count of active keyframes, the oldest keeps
             // only its pose and depths (the frozen keyframes are the oldest ones).
-            let first_active = self.keyframes.iter().take_while(|k| k.frozen).count();
+            let first_active = self.first_active();
             if k + 1 - first_active > self.config.video.buffer {
                 self.keyframes[first_active].freeze();
             }
@@ -1660,7 +1659,7 @@ impl Slam {
                 cam_from_ref: pose * ref_pose.inverse(),
                 lost,
             });
-            if self.tuning.refill && !lost && self.tuning.refill_max_pending > 0 {
+            if self.refills() && !lost {
                 if self.pending.len() >= self.tuning.refill_max_pending {
                     self.pending.pop_front();
                 }
@@ -2088,8 +2087,7 @@ impl Slam {
         }
         self.removed_keyframes += 1;
         if let Some(idx) = own_record
-            && self.tuning.refill
-            && self.tuning.refill_max_pending > 0
+            && self.refills()
             && self.pending.len() < self.tuning.refill_max_pending
             && !self.records[idx].lost
         {
@@ -2097,6 +2095,16 @@ impl Slam {
         }
         tracing::debug!(keyframe = r, distance, "redundant keyframe removed");
         true
+    }
+
+    /// Whether tracked frames wait for the refill ([`SystemTuning::refill`]).
+    fn refills(&self) -> bool {
+        self.tuning.refill && self.tuning.refill_max_pending > 0
+    }
+
+    /// The oldest keyframe still in the buffer: the frozen ones come first.
+    fn first_active(&self) -> usize {
+        self.keyframes.iter().take_while(|k| k.frozen).count()
     }
 
     /// The frontend's rounds for a new keyframe: windowed BA over the last keyframes, or the
@@ -2115,7 +2123,7 @@ impl Slam {
             .window
             .min(self.tuning.frontend_window)
             .max(2);
-        let first_active = self.keyframes.iter().take_while(|k| k.frozen).count();
+        let first_active = self.first_active();
         let start = n.saturating_sub(window).max(first_active);
         self.window_ba(
             start,
@@ -2144,7 +2152,7 @@ impl Slam {
     fn graph_frontend(&mut self) -> Result<(), SlamError> {
         let f = self.config.frontend.clone();
         let n = self.keyframes.len();
-        let first_active = self.keyframes.iter().take_while(|k| k.frozen).count();
+        let first_active = self.first_active();
         let mut graph = std::mem::take(&mut self.frontend_graph);
         graph.retire_older_than(f.max_age);
         let t0 = n.saturating_sub(f.new_edge_lookback).max(first_active);
@@ -2182,15 +2190,16 @@ impl Slam {
         // Retired edges can only take part again while both ends are at least `t_min`, which
         // does not decrease: drop the others and their targets.
         graph.rm_inactive(|e| e.ii < t_min || e.jj < t_min);
+        // Retired edges that ran at least one round (they have targets to keep).
+        let usable: Vec<_> = graph
+            .inactive()
+            .iter()
+            .filter(|e| !e.payload.target.is_empty())
+            .collect();
         let mut kfs: Vec<usize> = graph
             .edges()
             .iter()
-            .chain(
-                graph
-                    .inactive()
-                    .iter()
-                    .filter(|e| !e.payload.target.is_empty()),
-            )
+            .chain(usable.iter().copied())
             .flat_map(|e| [e.ii, e.jj])
             .collect();
         kfs.sort_unstable();
@@ -2207,10 +2216,8 @@ impl Slam {
         if self.rig.is_some() {
             edges.extend((0..kfs.len()).map(|a| BaEdge::right(a, a)));
         }
-        let retired: Vec<RetiredEdge<'_>> = graph
-            .inactive()
+        let retired: Vec<RetiredEdge<'_>> = usable
             .iter()
-            .filter(|e| !e.payload.target.is_empty())
             .map(|e| RetiredEdge {
                 edge: BaEdge::new(slot(e.ii), slot(e.jj)),
                 target: &e.payload.target,
@@ -2470,11 +2477,11 @@ impl Slam {
                     eta[a * hw..(a + 1) * hw].fill(mean);
                 }
             }
-            let target: Vec<f32> = coords
-                .iter()
-                .zip(&out.delta)
-                .map(|(c, d)| *c + *d)
-                .collect();
+            // The targets, `coords + delta`, in place of the revisions.
+            for (d, c) in out.delta.iter_mut().zip(&coords) {
+                *d += *c;
+            }
+            let target = &out.delta;
             // The problem's edges are sorted: the call's and the retired ones, merged.
             let edge_at = |i: usize| match i.checked_sub(ne) {
                 None => edges[i],
@@ -2522,12 +2529,6 @@ impl Slam {
             if !report.status.is_ok() {
                 tracing::warn!(status = ?report.status, "window BA failed; keeping the last estimate");
             }
-            if round + 1 == rounds {
-                last = Some(EdgeOutputs {
-                    target,
-                    weight: out.weight.clone(),
-                });
-            }
             for (a, &k) in kfs.iter().enumerate() {
                 let kf = &mut self.keyframes[k];
                 kf.cam_from_world = problem.cam_from_world[a];
@@ -2551,6 +2552,12 @@ impl Slam {
                         *known = true;
                     }
                 }
+            }
+            if round + 1 == rounds {
+                last = Some(EdgeOutputs {
+                    target: out.delta,
+                    weight: out.weight,
+                });
             }
         }
         if reuse_outputs {
@@ -2660,7 +2667,7 @@ impl Slam {
     fn warm_up_pass(&mut self) -> Result<(), SlamError> {
         let f = self.config.frontend.clone();
         let n = self.keyframes.len();
-        let first_active = self.keyframes.iter().take_while(|k| k.frozen).count();
+        let first_active = self.first_active();
         if f.init_iters == 0 || n - first_active < 2 {
             return Ok(());
         }
@@ -2683,7 +2690,7 @@ impl Slam {
     fn global_pass(&mut self) -> Result<(), SlamError> {
         let t = Instant::now();
         let n = self.keyframes.len();
-        let first_active = self.keyframes.iter().take_while(|k| k.frozen).count();
+        let first_active = self.first_active();
         if n - first_active >= 2 && self.tuning.backend_iters > 0 {
             let proximity = if self.config.backend.proximity {
                 self.proximity_pairs(first_active, n)?
