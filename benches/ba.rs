@@ -4,8 +4,8 @@
 //! the per-solve buffer setup). The adapter is printed.
 
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
-use densa::ba::bench::{BENCH_FRAME_STRIDE, EDGES_PER_KEYFRAME};
-use densa::ba::synthetic::{self, SyntheticOptions};
+use densa::app::bench::ba::{BENCH_FRAME_STRIDE, EDGES_PER_KEYFRAME};
+use densa::sim::ba_problem::{self, SyntheticOptions};
 use densa::ba::{BaConfig, DbaProblem, solve};
 use densa::gpu::{GpuContext, GpuOptions};
 
@@ -15,7 +15,7 @@ const CPU_SAMPLES: usize = 50;
 const GPU_SAMPLES: usize = 10;
 
 fn window(frames: usize, width: u32, height: u32) -> DbaProblem {
-    let mut s = synthetic::build(&SyntheticOptions {
+    let mut s = ba_problem::build(&SyntheticOptions {
         frames,
         frame_stride: BENCH_FRAME_STRIDE,
         width,
@@ -24,7 +24,7 @@ fn window(frames: usize, width: u32, height: u32) -> DbaProblem {
         ..SyntheticOptions::default()
     })
     .expect("synthetic window");
-    synthetic::perturb(&mut s.problem, 0.05, 3f64.to_radians(), 0.2, 17);
+    ba_problem::perturb(&mut s.problem, 0.05, 3f64.to_radians(), 0.2, 17);
     s.problem
 }
 
@@ -36,7 +36,7 @@ fn gn_iteration(c: &mut Criterion) {
         ..BaConfig::default()
     };
     // The `densa bench ba` report (median of 5 solves of 2 iterations, stage split).
-    match densa::ba::bench::run(&densa::ba::bench::BaBenchOptions::default()) {
+    match densa::app::bench::ba::run(&densa::app::bench::ba::BaBenchOptions::default()) {
         Ok(report) => {
             println!("{}", report.table());
             println!("{}", serde_json::to_string(&report).unwrap_or_default());

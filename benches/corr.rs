@@ -1,6 +1,6 @@
 //! Criterion benches of the correlation backends (`cargo bench --bench corr`).
 //!
-//! First prints the `densa::corr::bench::run` table and JSON (all shapes: 1, 8, 32 edges at
+//! First prints the `densa::app::bench::corr::run` table and JSON (all shapes: 1, 8, 32 edges at
 //! 48×64 and 30×40, D = 128; skip with `DENSA_CORR_BENCH_REPORT=0`), then runs criterion on a
 //! subset: CPU volume, pooling, lookup and on-the-fly lookup at 8 edges of 48×64, the lookup
 //! at 32 edges, and the GPU volume / lookup when an adapter works (wall time per call,
@@ -12,7 +12,7 @@
 //! report only).
 
 use criterion::{BenchmarkId, Criterion, Throughput};
-use densa::corr::bench::{BenchOptions, bench_coords, parse_shapes, run};
+use densa::app::bench::corr::{BenchOptions, bench_coords, parse_shapes, run};
 use densa::corr::{
     CorrBackend, CorrConfig, CorrPyramid, CpuCorr, Edge, FeatureMaps, GpuCorr, GpuCorrOptions,
     reference,

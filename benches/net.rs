@@ -5,7 +5,7 @@
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use densa::net::DroidNetworks;
-use densa::net::bench::{REAL_SIZE_PX, REAL_WEIGHTS_ENV};
+use densa::app::bench::net::{REAL_SIZE_PX, REAL_WEIGHTS_ENV};
 use densa::net::session::SessionOptions;
 use std::path::PathBuf;
 

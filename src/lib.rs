@@ -15,6 +15,7 @@
 //! - Pixel coordinates put the centre of the top-left pixel at (0, 0).
 //! - Units go in names: `_secs`, `_m`, `_px`.
 
+pub mod app;
 pub mod ba;
 pub mod config;
 pub mod corr;

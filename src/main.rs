@@ -556,17 +556,17 @@ fn bench(a: &BenchArgs, backend: BackendRequest) -> Result<()> {
     let gpu = backend != BackendRequest::Cpu;
     match a.what.as_str() {
         "corr" => {
-            let defaults = densa::corr::bench::BenchOptions::default();
-            let options = densa::corr::bench::BenchOptions {
+            let defaults = densa::app::bench::corr::BenchOptions::default();
+            let options = densa::app::bench::corr::BenchOptions {
                 gpu,
                 repeats: a.repeats.unwrap_or(defaults.repeats),
                 shapes: match &a.shapes {
-                    Some(s) => densa::corr::bench::parse_shapes(s)?,
+                    Some(s) => densa::app::bench::corr::parse_shapes(s)?,
                     None => defaults.shapes.clone(),
                 },
                 ..defaults
             };
-            let report = densa::corr::bench::run(&options)?;
+            let report = densa::app::bench::corr::run(&options)?;
             if a.json {
                 out!("{}", serde_json::to_string_pretty(&report)?);
             } else {
@@ -575,14 +575,14 @@ fn bench(a: &BenchArgs, backend: BackendRequest) -> Result<()> {
             Ok(())
         }
         "ba" => {
-            let options = densa::ba::bench::BaBenchOptions {
+            let options = densa::app::bench::ba::BaBenchOptions {
                 gpu,
                 repeats: a
                     .repeats
-                    .unwrap_or(densa::ba::bench::BaBenchOptions::default().repeats),
-                ..densa::ba::bench::BaBenchOptions::default()
+                    .unwrap_or(densa::app::bench::ba::BaBenchOptions::default().repeats),
+                ..densa::app::bench::ba::BaBenchOptions::default()
             };
-            let report = densa::ba::bench::run(&options)?;
+            let report = densa::app::bench::ba::run(&options)?;
             if a.json {
                 out!("{}", serde_json::to_string_pretty(&report)?);
             } else {
@@ -591,12 +591,12 @@ fn bench(a: &BenchArgs, backend: BackendRequest) -> Result<()> {
             Ok(())
         }
         "net" => {
-            let defaults = densa::net::bench::NetBenchOptions::default();
-            let options = densa::net::bench::NetBenchOptions {
+            let defaults = densa::app::bench::net::NetBenchOptions::default();
+            let options = densa::app::bench::net::NetBenchOptions {
                 repeats: a.repeats.unwrap_or(defaults.repeats),
                 ..defaults
             };
-            let report = densa::net::bench::run(&options)?;
+            let report = densa::app::bench::net::run(&options)?;
             if a.json {
                 out!("{}", serde_json::to_string_pretty(&report)?);
             } else {

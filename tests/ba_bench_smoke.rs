@@ -1,6 +1,6 @@
-//! `densa::ba::bench::run` on one small case: the report is complete and serialises.
+//! `densa::app::bench::ba::run` on one small case: the report is complete and serialises.
 
-use densa::ba::bench::{BaBenchCase, BaBenchOptions, run};
+use densa::app::bench::ba::{BaBenchCase, BaBenchOptions, run};
 
 #[test]
 fn bench_report_has_the_required_fields() {

@@ -3,7 +3,7 @@
 //! to < 1 mm and 0.05° and the depths to < 0.5 % (mono after Sim3 alignment, RGB-D, stereo,
 //! and with 10 % low-weight outliers), plus motion-only and depth-only BA.
 
-use densa::ba::synthetic::{self, SyntheticBa, SyntheticOptions};
+use densa::sim::ba_problem::{self, SyntheticBa, SyntheticOptions};
 use densa::ba::{BaConfig, BaStatus, solve};
 use densa::eval::align::umeyama;
 use densa::geometry::{Se3, Sim3};
@@ -97,12 +97,12 @@ fn run_case(
     depth_p99_only: bool,
     label: &str,
 ) {
-    let mut s = synthetic::build(&options).unwrap();
+    let mut s = ba_problem::build(&options).unwrap();
     if let Some((fraction, weight)) = outliers {
-        let n = synthetic::add_outliers(&mut s.problem, fraction, weight, 11);
+        let n = ba_problem::add_outliers(&mut s.problem, fraction, weight, 11);
         assert!(n > 0);
     }
-    synthetic::perturb(
+    ba_problem::perturb(
         &mut s.problem,
         PERTURB_M,
         PERTURB_DEG.to_radians(),
@@ -251,12 +251,12 @@ fn rgbd_with_droid_alpha_and_outliers_keeps_the_bulk() {
 
 #[test]
 fn motion_only_tracks_a_new_frame() {
-    let mut s = synthetic::build(&SyntheticOptions::default()).unwrap();
+    let mut s = ba_problem::build(&SyntheticOptions::default()).unwrap();
     // Everything but the last frame fixed, depths fixed at the truth: track the last frame.
     let n = s.problem.num_frames();
     s.problem.fix_first(n - 1);
     s.problem.fix_depths = true;
-    synthetic::perturb(
+    ba_problem::perturb(
         &mut s.problem,
         PERTURB_M,
         PERTURB_DEG.to_radians(),
@@ -284,10 +284,10 @@ fn motion_only_tracks_a_new_frame() {
 
 #[test]
 fn depth_only_recovers_depths_in_one_step_per_pixel() {
-    let mut s = synthetic::build(&SyntheticOptions::default()).unwrap();
+    let mut s = ba_problem::build(&SyntheticOptions::default()).unwrap();
     let n = s.problem.num_frames();
     s.problem.fix_first(n);
-    synthetic::perturb(
+    ba_problem::perturb(
         &mut s.problem,
         PERTURB_M,
         PERTURB_DEG.to_radians(),
@@ -311,9 +311,9 @@ fn depth_only_recovers_depths_in_one_step_per_pixel() {
 
 #[test]
 fn fixed_poses_stay_fixed_and_solve_is_deterministic() {
-    let mut a = synthetic::build(&SyntheticOptions::default()).unwrap();
+    let mut a = ba_problem::build(&SyntheticOptions::default()).unwrap();
     a.problem.fix_first(2);
-    synthetic::perturb(
+    ba_problem::perturb(
         &mut a.problem,
         PERTURB_M,
         PERTURB_DEG.to_radians(),

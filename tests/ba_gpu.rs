@@ -3,7 +3,7 @@
 //! `VK_DRIVER_FILES=/usr/share/vulkan/icd.d/lvp_icd.x86_64.json DENSA_REQUIRE_GPU=1 cargo test --test ba_gpu`.
 
 use densa::ba::gpu::{Reduction, WgpuBackend};
-use densa::ba::synthetic::{self, SyntheticBa, SyntheticOptions};
+use densa::sim::ba_problem::{self, SyntheticBa, SyntheticOptions};
 use densa::ba::{BaBackend, BaConfig, BaStatus, CpuBackend, DbaProblem, Edge};
 use densa::gpu::test_support::context_or_skip;
 
@@ -19,8 +19,8 @@ const ROT_TOL_DEG: f64 = 0.05;
 const DEPTH_TOL: f64 = 5e-3;
 
 fn perturbed(options: SyntheticOptions, seed: u64) -> SyntheticBa {
-    let mut s = synthetic::build(&options).unwrap();
-    synthetic::perturb(&mut s.problem, 0.05, 3f64.to_radians(), 0.2, seed);
+    let mut s = ba_problem::build(&options).unwrap();
+    ba_problem::perturb(&mut s.problem, 0.05, 3f64.to_radians(), 0.2, seed);
     s
 }
 
@@ -189,11 +189,11 @@ fn gpu_motion_only_depth_only_and_failure() {
         ..BaConfig::default()
     };
     // Motion only: depths fixed at the truth.
-    let mut s = synthetic::build(&SyntheticOptions::default()).unwrap();
+    let mut s = ba_problem::build(&SyntheticOptions::default()).unwrap();
     let n = s.problem.num_frames();
     s.problem.fix_first(n - 1);
     s.problem.fix_depths = true;
-    synthetic::perturb(&mut s.problem, 0.05, 3f64.to_radians(), 0.2, 3);
+    ba_problem::perturb(&mut s.problem, 0.05, 3f64.to_radians(), 0.2, 3);
     let r = gpu.solve(&mut s.problem, &config).unwrap();
     let (t, rot, _) = max_errors(&s);
     assert!(
@@ -202,14 +202,14 @@ fn gpu_motion_only_depth_only_and_failure() {
     );
     assert_eq!(s.problem.disps, s.true_disps);
     // Depth only.
-    let mut s = synthetic::build(&SyntheticOptions::default()).unwrap();
+    let mut s = ba_problem::build(&SyntheticOptions::default()).unwrap();
     s.problem.fix_first(n);
-    synthetic::perturb(&mut s.problem, 0.05, 3f64.to_radians(), 0.2, 4);
+    ba_problem::perturb(&mut s.problem, 0.05, 3f64.to_radians(), 0.2, 4);
     let r = gpu.solve(&mut s.problem, &config).unwrap();
     let (t, _, d) = max_errors(&s);
     assert!(r.status.is_ok() && t == 0.0 && d < DEPTH_TOL, "{r:?} {d}");
     // An unconstrained free pose without damping: the failure is reported, nothing moves.
-    let mut s = synthetic::build(&SyntheticOptions::default()).unwrap();
+    let mut s = ba_problem::build(&SyntheticOptions::default()).unwrap();
     let keep: Vec<usize> = (0..s.problem.edges.len())
         .filter(|&e| s.problem.edges[e].source != 4 && s.problem.edges[e].target != 4)
         .collect();

@@ -2,7 +2,7 @@
 //! against central differences of re-solved problems (f64, CPU).
 
 use densa::ba::grad::{LossGradient, implicit_gradient};
-use densa::ba::synthetic::{self, SyntheticOptions};
+use densa::sim::ba_problem::{self, SyntheticOptions};
 use densa::ba::{BaConfig, BaError, BaStatus, DbaProblem, solve};
 use densa::geometry::Se3;
 
@@ -22,7 +22,7 @@ fn tight() -> BaConfig {
 
 /// A tiny problem with noisy targets and uneven weights, solved to convergence.
 fn solved_problem(stereo: bool) -> DbaProblem {
-    let mut s = synthetic::build(&SyntheticOptions {
+    let mut s = ba_problem::build(&SyntheticOptions {
         frames: 3,
         width: 8,
         height: 6,

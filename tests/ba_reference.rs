@@ -4,7 +4,7 @@
 use densa::ba::dense_ref::dense_step;
 use densa::ba::linearize::{linearize, pixel_jacobians};
 use densa::ba::schur::step;
-use densa::ba::synthetic::{self, SyntheticOptions};
+use densa::sim::ba_problem::{self, SyntheticOptions};
 use densa::ba::{BaConfig, BaError, BaStatus, Camera, DbaProblem, Edge, SensorDepth, solve};
 use densa::geometry::{Intrinsics, Se3, So3};
 use glam::DVec3;
@@ -254,7 +254,7 @@ fn schur_matches_dense_full_system() {
 
 #[test]
 fn schur_matches_dense_on_sim_scene() {
-    let mut s = synthetic::build(&SyntheticOptions {
+    let mut s = ba_problem::build(&SyntheticOptions {
         frames: 3,
         width: 8,
         height: 6,
@@ -263,7 +263,7 @@ fn schur_matches_dense_on_sim_scene() {
         ..SyntheticOptions::default()
     })
     .unwrap();
-    synthetic::perturb(&mut s.problem, 0.05, 0.05, 0.2, 7);
+    ba_problem::perturb(&mut s.problem, 0.05, 0.05, 0.2, 7);
     assert_steps_agree(&s.problem, &BaConfig::default(), "sim stereo");
 }
 

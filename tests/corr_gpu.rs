@@ -401,7 +401,7 @@ fn texture_kernel_needs_subgroups() {
 /// adapter runs and names the ones it skips.
 #[test]
 fn bench_report_sweeps_kernels() {
-    use densa::corr::bench::{BenchOptions, BenchShape, run};
+    use densa::app::bench::corr::{BenchOptions, BenchShape, run};
     let Some(ctx) = context_or_skip("bench_report_sweeps_kernels") else {
         return;
     };

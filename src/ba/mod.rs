@@ -38,7 +38,6 @@
 // Small dense blocks (6x6, 2x13) read best as index loops that mirror the equations.
 #![allow(clippy::needless_range_loop)]
 
-pub mod bench;
 pub mod cpu;
 pub mod dense_ref;
 pub mod gpu;
@@ -47,7 +46,6 @@ pub mod linearize;
 pub mod problem;
 pub mod retract;
 pub mod schur;
-pub mod synthetic;
 
 pub use cpu::{CpuBackend, solve};
 pub use problem::{

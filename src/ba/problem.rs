@@ -179,9 +179,6 @@ pub enum BaError {
     /// The wgpu backend failed (device, buffers, pipelines or readback).
     #[error("ba wgpu backend: {0}")]
     Gpu(#[from] crate::gpu::GpuError),
-    /// Building a synthetic scene failed.
-    #[error("ba synthetic scene: {0}")]
-    Sim(#[from] crate::sim::SimError),
 }
 
 fn check_len(

@@ -1006,7 +1006,7 @@ mod tests {
     /// Each pixel plus a flow of up to ±`flow` pixels, with some far and non-finite values.
     fn coords(seed: u64, edges: usize, h: usize, w: usize) -> Vec<f32> {
         let mut c = reference::stress_coords(seed, edges, h, w);
-        let smooth = crate::corr::bench::bench_coords(edges, h, w);
+        let smooth = crate::corr::reference::bench_coords(edges, h, w);
         // Half the pixels get a smooth flow (mostly interior windows), half the stress set.
         for (n, v) in c.chunks_exact_mut(2).enumerate() {
             if n % 2 == 0 {

@@ -48,7 +48,6 @@
 //! [`reference`](mod@reference) is a naive f64 twin for tests. [`memory`] gives bytes per edge for each
 //! variant and picks one under a budget.
 
-pub mod bench;
 pub mod cpu;
 pub mod gpu;
 pub mod memory;

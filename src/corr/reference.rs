@@ -282,3 +282,25 @@ pub fn stress_coords(seed: u64, edges: usize, h: usize, w: usize) -> Vec<f32> {
     }
     out
 }
+
+/// Largest synthetic flow of the benchmark coordinates, pixels.
+pub const FLOW_PX: f32 = 4.0;
+
+/// Coordinates `[E, H, W, 2]`: each pixel plus a deterministic flow within ±[`FLOW_PX`].
+pub fn bench_coords(edges: usize, h: usize, w: usize) -> Vec<f32> {
+    /// Golden-ratio increment: a low-discrepancy sequence in [0, 1).
+    const PHI: f32 = 0.618_034;
+    let mut out = Vec::with_capacity(edges * h * w * 2);
+    let mut t = 0.0f32;
+    for _ in 0..edges {
+        for v in 0..h {
+            for u in 0..w {
+                t = (t + PHI).fract();
+                let s = (t + PHI).fract();
+                out.push(u as f32 + FLOW_PX * (2.0 * t - 1.0));
+                out.push(v as f32 + FLOW_PX * (2.0 * s - 1.0));
+            }
+        }
+    }
+    out
+}

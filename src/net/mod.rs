@@ -14,7 +14,6 @@
 //!   a weights folder written by `tools/droid_export/droid_export.py`. The engine's learned
 //!   operator is [`crate::update::learned`]; [`bench`](mod@bench) is `densa bench net`.
 
-pub mod bench;
 pub mod cnet;
 pub mod droid;
 pub mod fnet;

@@ -26,6 +26,7 @@
 //! - Optional 2x2 supersampling ([`SimConfig::supersample`], default on) for anti-aliasing.
 //! - Determinism: same config → bit-identical images (f64 per pixel, no shared state).
 
+pub mod ba_problem;
 pub mod dataset;
 pub mod noise;
 pub mod path;

@@ -11,10 +11,11 @@
 //! Features are uniform in `[−1, 1)` (seeded); coordinates are each pixel plus a
 //! deterministic sub-pixel flow within ±[`FLOW_PX`].
 
-use super::{
+use crate::corr::{
     CorrBackend, CorrConfig, CorrError, CorrPyramid, CpuCorr, Edge, FeatureMaps, GpuCorr,
     GpuCorrOptions, VolumeKernelKind, VolumeStorage, reference,
 };
+use crate::corr::reference::{FLOW_PX, bench_coords};
 use crate::corr::gpu::tex_kernel_supported;
 use crate::gpu::{GpuContext, GpuOptions};
 use faer::linalg::matmul::matmul;
@@ -22,8 +23,6 @@ use faer::{Accum, Mat, Par};
 use serde::Serialize;
 use std::time::Instant;
 
-/// Largest synthetic flow of the benchmark coordinates, pixels.
-pub const FLOW_PX: f32 = 4.0;
 /// Default number of timed runs per figure (the minimum is reported).
 pub const DEFAULT_REPEATS: usize = 3;
 /// Default edge counts.
@@ -277,25 +276,6 @@ fn min_by<T>(
     Ok((out, best))
 }
 
-/// Coordinates `[E, H, W, 2]`: each pixel plus a deterministic flow within ±[`FLOW_PX`].
-pub fn bench_coords(edges: usize, h: usize, w: usize) -> Vec<f32> {
-    /// Golden-ratio increment: a low-discrepancy sequence in [0, 1).
-    const PHI: f32 = 0.618_034;
-    let mut out = Vec::with_capacity(edges * h * w * 2);
-    let mut t = 0.0f32;
-    for _ in 0..edges {
-        for v in 0..h {
-            for u in 0..w {
-                t = (t + PHI).fract();
-                let s = (t + PHI).fract();
-                out.push(u as f32 + FLOW_PX * (2.0 * t - 1.0));
-                out.push(v as f32 + FLOW_PX * (2.0 * s - 1.0));
-            }
-        }
-    }
-    out
-}
-
 fn gflops(shape: &BenchShape, secs: f64) -> f64 {
     let p = (shape.h * shape.w) as f64;
     2.0 * p * p * shape.d as f64 * shape.edges as f64 / secs / FLOPS_PER_GFLOP
@@ -332,7 +312,7 @@ pub fn parse_shapes(list: &str) -> Result<Vec<BenchShape>, CorrError> {
                 && shape.h > 0
                 && shape.w > 0
                 && shape.d > 0
-                && shape.d.is_multiple_of(super::FEATURE_DIM_MULTIPLE);
+                && shape.d.is_multiple_of(crate::corr::FEATURE_DIM_MULTIPLE);
             if ok { Ok(shape) } else { Err(bad()) }
         })
         .collect()

@@ -3,17 +3,17 @@
 //!
 //! Each case renders a [`crate::sim`] window, perturbs it (5 cm, 3°, ±20 % depth) and times
 //! `iterations` Gauss–Newton iterations, `repeats` times from the same start; per-stage times
-//! are the solver's own ([`super::BaTimings`]), the wall time includes everything. The median
+//! are the solver's own ([`crate::ba::BaTimings`]), the wall time includes everything. The median
 //! over repeats is reported. With `gpu` set and an adapter available (`DENSA_ADAPTER` picks
-//! one), the same solves run on the wgpu backend ([`super::gpu`]); GPU stage times are wall
+//! one), the same solves run on the wgpu backend ([`crate::ba::gpu`]); GPU stage times are wall
 //! times around each stage (dispatch, wait and readback), and `gpu_ms_per_iter` includes the
 //! per-solve buffer setup. Without an adapter `gpu_ms_per_iter` is `null` and `adapter` says
 //! why.
 
-use super::cpu::solve;
-use super::gpu::Reduction;
-use super::problem::{BaConfig, BaError, BaTimings, DbaProblem};
-use super::synthetic::{self, SyntheticOptions};
+use crate::ba::cpu::solve;
+use crate::ba::gpu::Reduction;
+use crate::ba::problem::{BaConfig, BaError, BaTimings, DbaProblem};
+use crate::sim::ba_problem::{self, SyntheticOptions};
 use crate::gpu::{GpuContext, GpuOptions};
 use serde::Serialize;
 use std::time::Instant;
@@ -73,7 +73,7 @@ impl Default for BaBenchOptions {
         }
         Self {
             cases,
-            iterations: super::problem::DROID_ITERATIONS,
+            iterations: crate::ba::problem::DROID_ITERATIONS,
             repeats: 5,
             gpu: true,
         }
@@ -268,15 +268,16 @@ pub fn run(options: &BaBenchOptions) -> Result<BaBenchReport, BaError> {
     };
     let mut cases = Vec::new();
     for case in &options.cases {
-        let mut s = synthetic::build(&SyntheticOptions {
+        let mut s = ba_problem::build(&SyntheticOptions {
             frames: case.frames,
             frame_stride: BENCH_FRAME_STRIDE,
             width: case.width,
             height: case.height,
             edge_count: Some(EDGES_PER_KEYFRAME * case.frames),
             ..SyntheticOptions::default()
-        })?;
-        synthetic::perturb(
+        })
+        .map_err(|e| BaError::Unsupported(format!("benchmark window: {e}")))?;
+        ba_problem::perturb(
             &mut s.problem,
             PERTURB_M,
             PERTURB_DEG.to_radians(),
@@ -288,7 +289,7 @@ pub fn run(options: &BaBenchOptions) -> Result<BaBenchReport, BaError> {
         })?;
         let time_gpu = |ctx: &GpuContext, reduction: Reduction| {
             time_solves(&s.problem, options.repeats, |p| {
-                super::gpu::solve_with(ctx, p, &config, reduction)
+                crate::ba::gpu::solve_with(ctx, p, &config, reduction)
                     .map(|r| (r.iterations, r.timings))
             })
         };

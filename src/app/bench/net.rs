@@ -8,11 +8,11 @@
 //! median of [`NetBenchOptions::repeats`] runs after one warm-up run; inputs are
 //! deterministic synthetic data (the networks' cost does not depend on the values).
 
-use super::NetError;
-use super::droid::DroidNetworks;
-use super::session::SessionOptions;
-use super::tensor::NET_STRIDE;
-use super::update::{FLOW_CHANNELS, UpdateNetInput};
+use crate::net::NetError;
+use crate::net::droid::DroidNetworks;
+use crate::net::session::SessionOptions;
+use crate::net::tensor::NET_STRIDE;
+use crate::net::update::{FLOW_CHANNELS, UpdateNetInput};
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -179,7 +179,7 @@ const TINY_SIZE_PX: (usize, usize) = (48, 64);
 
 /// Runs the benchmark.
 pub fn run(o: &NetBenchOptions) -> Result<NetBenchReport, NetError> {
-    let (path, version) = super::runtime::init()?;
+    let (path, version) = crate::net::runtime::init()?;
     let opts = SessionOptions {
         intra_threads: o.threads,
         ..SessionOptions::default()

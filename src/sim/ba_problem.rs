@@ -7,10 +7,11 @@
 //! camera, `i == j` included). Targets are the exact projections `proj(G_ij X(p, d_true))` at the
 //! true poses, with unit weights (zero where the depth-ratio test fails).
 
-use super::linearize::project_pixel;
-use super::problem::{BaError, DROID_MIN_DEPTH_RATIO, DbaProblem, Edge, SensorDepth};
+use crate::ba::linearize::project_pixel;
+use super::SimError;
+use crate::ba::problem::{DROID_MIN_DEPTH_RATIO, DbaProblem, Edge, SensorDepth};
 use crate::geometry::{Se3, So3};
-use crate::sim::{SimConfig, SimScene};
+use super::{SimConfig, SimScene};
 use glam::DVec3;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -72,11 +73,13 @@ pub struct SyntheticBa {
 }
 
 /// Builds the problem described by `options`.
-pub fn build(options: &SyntheticOptions) -> Result<SyntheticBa, BaError> {
+pub fn build(options: &SyntheticOptions) -> Result<SyntheticBa, SimError> {
     if options.frames < 2 || options.frame_stride == 0 || options.edge_radius == 0 {
-        return Err(BaError::Unsupported(format!(
-            "synthetic options need frames >= 2, frame_stride >= 1 and edge_radius >= 1, got {options:?}"
-        )));
+        return Err(SimError::InvalidArgument {
+            name: "SyntheticOptions",
+            expected: "frames >= 2, frame_stride >= 1 and edge_radius >= 1",
+            got: format!("{options:?}"),
+        });
     }
     let cfg = SimConfig {
         width: options.width,

@@ -33,6 +33,10 @@
 //! stride = 2
 //! ```
 
+mod system;
+
+pub use system::*;
+
 use crate::features::{FeatureConfig, FeatureError};
 use crate::io::{CropRect, LoadOptions, Resize};
 use std::path::Path;
@@ -284,12 +288,12 @@ impl Default for MotionFilterConfig {
 /// The frontend: local bundle adjustment over the newest keyframes.
 ///
 /// Two edge sets ([`FrontendEdges`]): the default fixed window (`window`, `radius`, capped by
-/// [`crate::slam::SystemTuning::frontend_window`]), or DROID's factor graph kept from call to
+/// [`SystemTuning::frontend_window`]), or DROID's factor graph kept from call to
 /// call (`edges = "graph"`: `window`, `radius`, `thresh_px`, `nms`, `max_age`, `max_factors`,
 /// `new_edge_lookback`, `inactive_margin`). DROID's redundant-keyframe test
 /// (`keyframe_thresh_px`) and warm-up pass (`warmup`, `init_iters`, `init_radius`) run with
 /// either. `iters1` and `iters2` are not read: the frontend runs
-/// [`crate::slam::SystemTuning::frontend_iters`] rounds per keyframe, then the test.
+/// [`SystemTuning::frontend_iters`] rounds per keyframe, then the test.
 ///
 /// The three DROID mechanisms are **off by default**: with the weight-free operator each was
 /// measured to cost accuracy on TUM fr1/rpy (120 frames, `--stride 1`; means over seven
@@ -360,7 +364,7 @@ pub struct FrontendConfig {
 #[serde(rename_all = "lowercase")]
 pub enum FrontendEdges {
     /// A fixed window: every pair at most `radius` apart among the newest `window` keyframes
-    /// (at most [`crate::slam::SystemTuning::frontend_window`]), rebuilt on every call, the
+    /// (at most [`SystemTuning::frontend_window`]), rebuilt on every call, the
     /// oldest held fixed.
     #[default]
     Window,
@@ -406,7 +410,7 @@ pub struct BackendConfig {
     /// in `test_euroc.py`.
     pub nms: usize,
     /// Update steps of the first global pass at termination (`droid.py`: `backend(7)`). Not
-    /// read: densa's passes run [`crate::slam::SystemTuning::backend_iters`] rounds.
+    /// read: densa's passes run [`SystemTuning::backend_iters`] rounds.
     pub steps_first: usize,
     /// Update steps of the second pass (`droid.py`: `backend(12)`). Not read (one pass).
     pub steps_second: usize,
@@ -591,7 +595,7 @@ pub struct SlamConfig {
     pub video: VideoConfig,
     /// densa's engine settings that DROID-SLAM has no counterpart for (the weight-free
     /// operator, tracking rounds, loss detection).
-    pub system: crate::slam::SystemTuning,
+    pub system: SystemTuning,
     /// Depth priors (`--mode prior`): scale recovery method, reference period, crop, EWMA.
     pub prior: crate::prior::PriorConfig,
     /// The update operator: `classical` (weight-free, default) or `learned` (DROID-SLAM's
@@ -874,8 +878,8 @@ fn key_reference() -> Result<toml::Table, ConfigError> {
     let mut r = SlamConfig::default();
     r.input.crop = Some(TUM_CROP);
     r.input.max_frames = Some(1);
-    r.system.frontend_iters = Some(crate::slam::DEFAULT_FRONTEND_ITERS);
-    r.system.reuse_tol_cells = Some(crate::slam::DEFAULT_REUSE_TOL_CELLS);
+    r.system.frontend_iters = Some(DEFAULT_FRONTEND_ITERS);
+    r.system.reuse_tol_cells = Some(DEFAULT_REUSE_TOL_CELLS);
     r.backend.every = Some(1);
     r.update.weights = Some(std::path::PathBuf::from("weights"));
     r.update.threads = Some(1);
