@@ -4,8 +4,8 @@
 //! Prints "skipping: ..." without ONNX Runtime.
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use densa::net::DroidNetworks;
 use densa::app::bench::net::{REAL_SIZE_PX, REAL_WEIGHTS_ENV};
+use densa::net::DroidNetworks;
 use densa::net::session::SessionOptions;
 use std::path::PathBuf;
 

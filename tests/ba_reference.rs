@@ -4,9 +4,9 @@
 use densa::ba::dense_ref::dense_step;
 use densa::ba::linearize::{linearize, pixel_jacobians};
 use densa::ba::schur::step;
-use densa::sim::ba_problem::{self, SyntheticOptions};
 use densa::ba::{BaConfig, BaError, BaStatus, Camera, DbaProblem, Edge, SensorDepth, solve};
 use densa::geometry::{Intrinsics, Se3, So3};
+use densa::sim::ba_problem::{self, SyntheticOptions};
 use glam::DVec3;
 
 /// Central-difference step (tangent units and inverse depth).

@@ -114,8 +114,7 @@ use crate::geometry::{Intrinsics, Se3};
 use crate::gpu::GpuContext;
 use crate::io::{Frame, RowTiming};
 use crate::update::{
-    ClassicalOperator, EdgeFrames, EdgeImages, Luma, UpdateInput, UpdateOperator,
-    UpdateOutput,
+    ClassicalOperator, EdgeFrames, EdgeImages, Luma, UpdateInput, UpdateOperator, UpdateOutput,
 };
 use glam::{DVec2, DVec3};
 use image::RgbImage;
@@ -2584,7 +2583,9 @@ pub const POINT_CONSISTENCY: f64 = 0.05;
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::{DEFAULT_REUSE_TOL_CELLS, DEFAULT_REUSE_TOL_CELLS_RGBD};
+    use crate::config::{
+        DEFAULT_REUSE_TOL_CELLS, DEFAULT_REUSE_TOL_CELLS_RGBD, REKEY_MIN_SHIFT_PX,
+    };
 
     #[test]
     fn reuse_tolerance_defaults_by_mode_and_a_set_value_applies_to_every_mode() {

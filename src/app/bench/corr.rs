@@ -9,14 +9,14 @@
 //! warm-up. GFLOP/s count `2·P²·D` flops per edge (`P = H·W`).
 //!
 //! Features are uniform in `[−1, 1)` (seeded); coordinates are each pixel plus a
-//! deterministic sub-pixel flow within ±[`FLOW_PX`].
+//! deterministic sub-pixel flow within ±[`crate::corr::reference::FLOW_PX`].
 
+use crate::corr::gpu::tex_kernel_supported;
+use crate::corr::reference::bench_coords;
 use crate::corr::{
     CorrBackend, CorrConfig, CorrError, CorrPyramid, CpuCorr, Edge, FeatureMaps, GpuCorr,
     GpuCorrOptions, VolumeKernelKind, VolumeStorage, reference,
 };
-use crate::corr::reference::{FLOW_PX, bench_coords};
-use crate::corr::gpu::tex_kernel_supported;
 use crate::gpu::{GpuContext, GpuOptions};
 use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, Par};
