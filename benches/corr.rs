@@ -12,7 +12,8 @@
 //! report only).
 
 use criterion::{BenchmarkId, Criterion, Throughput};
-use densa::app::bench::corr::{BenchOptions, bench_coords, parse_shapes, run};
+use densa::app::bench::corr::{BenchOptions, parse_shapes, run};
+use densa::corr::reference::bench_coords;
 use densa::corr::{
     CorrBackend, CorrConfig, CorrPyramid, CpuCorr, Edge, FeatureMaps, GpuCorr, GpuCorrOptions,
     reference,
