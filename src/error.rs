@@ -18,12 +18,6 @@ pub enum Error {
     /// The frame graph.
     #[error(transparent)]
     Graph(#[from] crate::graph::GraphError),
-    /// The keyframe buffer.
-    #[error(transparent)]
-    Video(#[from] crate::video::VideoError),
-    /// The trajectory filler.
-    #[error(transparent)]
-    Filler(#[from] crate::traj_filler::FillerError),
     /// The SLAM system.
     #[error(transparent)]
     Slam(#[from] crate::slam::SlamError),

@@ -31,10 +31,8 @@ pub mod net;
 pub mod prior;
 pub mod sim;
 pub mod slam;
-pub mod traj_filler;
 pub mod trajectory;
 pub mod update;
-pub mod video;
 
 pub use error::Error;
 pub use trajectory::Trajectory;

@@ -11,11 +11,13 @@
 //! `shaders/common/se3.wgsl` and `shaders/common/proj.wgsl`.
 
 pub mod camera;
+pub mod grid;
 pub mod se3;
 pub mod sim3;
 pub mod so3;
 
 pub use camera::Intrinsics;
+pub use grid::{CellStats, cell_stats, reproject_grid, transfer};
 pub use se3::Se3;
 pub use sim3::Sim3;
 pub use so3::So3;

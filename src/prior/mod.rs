@@ -229,30 +229,21 @@ pub fn crop_frame(frame: &Frame, rect: (u32, u32, u32, u32)) -> Frame {
     }
 }
 
-/// The median of each cell's valid relative values (more than half valid), else NaN.
+/// The median of each cell's valid relative values (more than half valid), else NaN
+/// ([`crate::geometry::cell_stats`]).
 fn grid_rel(rel: &[f32], width: u32, height: u32, ba: &BaDepths<'_>) -> Vec<f64> {
-    let s = ba.stride.max(1);
-    let mut out = vec![f64::NAN; ba.width * ba.height];
-    let mut vals = Vec::with_capacity(s * s);
-    for gy in 0..ba.height {
-        for gx in 0..ba.width {
-            vals.clear();
-            for y in gy * s..(gy * s + s).min(height as usize) {
-                for x in gx * s..(gx * s + s).min(width as usize) {
-                    let v = rel[y * width as usize + x];
-                    if scale::valid_rel(v) {
-                        vals.push(v);
-                    }
-                }
-            }
-            if vals.len() * 2 > s * s {
-                let mid = vals.len() / 2;
-                let (_, m, _) = vals.select_nth_unstable_by(mid, f32::total_cmp);
-                out[gy * ba.width + gx] = *m as f64;
-            }
-        }
-    }
-    out
+    crate::geometry::cell_stats(
+        rel,
+        width as usize,
+        height as usize,
+        ba.stride,
+        ba.width,
+        ba.height,
+        scale::valid_rel,
+    )
+    .into_iter()
+    .map(|cell| cell.map_or(f64::NAN, |c| f64::from(c.median)))
+    .collect()
 }
 
 /// A depth prior: models plus scale recovery (see the module docs).

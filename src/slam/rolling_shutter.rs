@@ -22,10 +22,19 @@
 //! The translation during the readout is neglected (it moves near points by
 //! `|v| δ f / Z`: at 0.5 m/s, 15 ms and 1 m about a pixel at 1/8 resolution of TUM's
 //! largest offsets, against several pixels for the rotation), and so is the lens distortion
-//! between the delivered and the sensor rows. The SLAM system predicts `ω` from the last two
-//! tracked frames ([`super::Slam`]).
+//! between the delivered and the sensor rows.
+//!
+//! # The angular velocity
+//! The rolling-shutter stage keeps the last tracked poses and predicts the next frame's `ω` over the
+//! last `system.rolling_shutter_span` of them, `ω = log(R_new R_old⁻¹)/Δt` (lagging by about
+//! two frames). Once a frame is tracked it is rectified again with the velocity up to its own
+//! pose (`system.rolling_shutter_rekey`) before it becomes a
+//! keyframe or waits for the refill, when that moves some pixel by at least
+//! [`crate::config::rekey_min_shift_px`]: measuring `ω` over one frame only, or skipping
+//! the second rectification, lets the tracking error feed back into the next rectification.
 
-use crate::geometry::Intrinsics;
+use crate::config::{SlamMode, SystemTuning, rekey_min_shift_px};
+use crate::geometry::{Intrinsics, Se3};
 use crate::io::preprocess::{RemapTable, remap_bilinear, remap_depth_nearest};
 use crate::io::{Frame, RowTiming};
 use glam::DVec3;
@@ -244,6 +253,72 @@ pub fn rectify_frame(frame: &Frame, omega_cam: DVec3) -> Frame {
         depth_m: frame.depth_m.as_ref().map(|d| remap_depth_nearest(d, &map)),
         depth_tstamp_secs: frame.depth_tstamp_secs,
         rolling_shutter: None,
+    }
+}
+
+/// The rolling-shutter stage: the last tracked poses, from which the angular velocity of the
+/// next frame is predicted (see the module docs).
+#[derive(Debug, Default)]
+pub(crate) struct RollingShutter {
+    /// `(stamp, cam_from_world)` of the last tracked frames, newest last (at most
+    /// `rolling_shutter_span + 1`).
+    recent_poses: std::collections::VecDeque<(f64, Se3)>,
+    /// The readout of the last rolling-shutter frame rectified (for the summary).
+    pub rectified_readout_s: Option<f64>,
+}
+
+impl RollingShutter {
+    /// Records a tracked pose, keeping the last `span + 1`.
+    pub fn record(&mut self, tstamp_secs: f64, cam_from_world: Se3, span: usize) {
+        self.recent_poses.push_back((tstamp_secs, cam_from_world));
+        while self.recent_poses.len() > span.max(1) + 1 {
+            self.recent_poses.pop_front();
+        }
+    }
+
+    /// The angular velocity (camera frame, rad/s) over the last `span` tracked frames (fewer
+    /// when fewer are tracked): `log(R_new R_old⁻¹)/Δt`; `None` before two frames are tracked.
+    fn recent_omega(&self, span: usize) -> Option<DVec3> {
+        let n = self.recent_poses.len();
+        let span = span.max(1).min(n.checked_sub(1)?);
+        if span == 0 {
+            return None;
+        }
+        let (t1, new) = self.recent_poses[n - 1];
+        let (t0, old) = self.recent_poses[n - 1 - span];
+        (t1 > t0).then(|| (new * old.inverse()).rotation.log() / (t1 - t0))
+    }
+
+    /// The angular velocity the next frame is predicted to turn at
+    /// ([`SystemTuning::rolling_shutter_span`]); zero before two frames are tracked.
+    pub fn predicted_omega(&self, tuning: &SystemTuning) -> DVec3 {
+        self.recent_omega(tuning.rolling_shutter_span)
+            .unwrap_or(DVec3::ZERO)
+    }
+
+    /// `frame`'s rolling-shutter timing when it is rectified ([`SystemTuning::rolling_shutter`]).
+    pub fn timing(tuning: &SystemTuning, frame: &Frame) -> Option<RowTiming> {
+        frame.rolling_shutter.filter(|_| tuning.rolling_shutter)
+    }
+
+    /// The angular velocity up to the newest tracked pose, when rectifying with it instead of
+    /// `first` moves some pixel by [`rekey_min_shift_px`] or more (`|Δω| · max|δ| · f`);
+    /// `None` otherwise.
+    pub fn rekey_omega(
+        &self,
+        mode: SlamMode,
+        first: DVec3,
+        timing: &RowTiming,
+        frame: &Frame,
+    ) -> Option<DVec3> {
+        let omega = self.recent_omega(1)?;
+        let h = f64::from(frame.size().1);
+        let max_offset = timing
+            .offset_secs(0.0)
+            .abs()
+            .max(timing.offset_secs(h - 1.0).abs());
+        let f = frame.intrinsics.fx.max(frame.intrinsics.fy);
+        ((omega - first).length() * max_offset * f >= rekey_min_shift_px(mode)).then_some(omega)
     }
 }
 
