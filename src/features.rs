@@ -1,6 +1,6 @@
-//! A fixed, weight-free dense descriptor at 1/`stride` resolution (issue 5, item 1): the
-//! stand-in for DROID-SLAM's learned feature network `fnet` (DROID-SLAM §3.1, "feature
-//! extraction") when no ONNX model is given.
+//! A fixed, weight-free dense descriptor at 1/`stride` resolution: the stand-in for
+//! DROID-SLAM's learned feature network `fnet` (DROID-SLAM §3.1, "feature extraction") when no
+//! ONNX model is given.
 //!
 //! # Output
 //! A [`FeatureMap`] of `H/s × W/s` cells (`s` = [`FeatureConfig::stride`], 8 by default, 4
@@ -37,15 +37,14 @@
 //! coarse channel gives context over ~3 cells, which separates repeated texture.
 //!
 //! # Why D = 128 by default
-//! Measured on `densa::sim` (frames 0/20/40/60 against 3 frames later, textured visible cells,
-//! 7 x 7 bilinear lookup window; `features_report_settings` in `tests/system_parts.rs`): the
-//! true match is the argmax for 66–100 % of cells with D = 32, 87–100 % with D = 64 and
-//! 95–100 % with D = 128, whose margin between the true and the best wrong correlation is also
-//! the largest (0.20 vs 0.15 for D = 64). Its 32 sites (a disc of radius ~3 spacings, i.e. about
-//! 1.5 cells) add context that separates repeated texture; extraction costs about 10 % more than
-//! D = 64, building a correlation volume twice as much (`O(D)` per pair of cells). It also
-//! matches the dimension of DROID-SLAM's learned `fnet`, so buffers are interchangeable. D is
-//! configurable (multiple of 4); 64 is a good choice where correlation cost dominates.
+//! On `densa::sim` frames (`features_report_settings` in `tests/system_parts.rs`) the true
+//! match is the argmax of a 7 x 7 bilinear lookup window for more cells with D = 128 than with
+//! 64 or 32, and with the largest margin over the best wrong correlation (the figures are in
+//! `docs/experiments.md`). Its 32 sites (a disc of radius ~3 spacings, i.e. about 1.5 cells)
+//! add context that separates repeated texture; a correlation volume costs twice as much as
+//! with D = 64 (`O(D)` per pair of cells), extraction a little more. It also matches the
+//! dimension of DROID-SLAM's learned `fnet`, so buffers are interchangeable. D is configurable
+//! (multiple of 4); 64 is a good choice where correlation cost dominates.
 
 use image::{GrayImage, RgbImage};
 use rayon::prelude::*;

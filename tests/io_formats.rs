@@ -941,8 +941,8 @@ fn euroc_state_groundtruth_reads_w_first_quaternions() {
     assert_eq!(euroc::ns_to_secs(1_500_000_000), 1.5);
 }
 
-/// The per-channel bilinear remap the loader used before [`remap_bilinear_rect`]'s blocks: the
-/// oracle for their bits.
+/// A plain per-pixel, per-channel bilinear remap: the oracle for the bits of
+/// [`remap_bilinear_rect`]'s blocks.
 fn remap_reference(img: &RgbImage, table: &RemapTable) -> RgbImage {
     let (w, h) = img.dimensions();
     let mut out = RgbImage::new(table.width, table.height);

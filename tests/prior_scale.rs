@@ -15,7 +15,7 @@ use densa::prior::{
 };
 use densa::sim::{SimConfig, SimDataset, SimScene};
 
-/// Issue 6's bound on the median relative error of recovered metric depth.
+/// The largest median relative error of recovered metric depth that the tests accept.
 const MAX_MEDIAN_REL_ERROR: f64 = 0.10;
 
 fn sim_frames(n: usize) -> Vec<Frame> {

@@ -410,8 +410,7 @@ fn optional_settings_are_unset_by_default_and_toml_values_round_trip() {
         ("[backend]\nevery = 0\n", |c| {
             c.backend.every == Some(0) && c.backend.period(512) == 0
         }),
-        // The learned operator's settings (these two were refused as unknown keys before
-        // the twelfth session).
+        // The learned operator's settings are known keys too.
         ("[update]\nweights = \"models/droid\"\nthreads = 2\n", |c| {
             c.update.weights.as_deref() == Some(std::path::Path::new("models/droid"))
                 && c.update.threads == Some(2)

@@ -7,17 +7,14 @@ baseline (0.5372 m), and none uses densa:
    translation this gives over the ground-truth translation between the two poses.
 2. Camera height: a RANSAC plane through the SGBM points of the road ahead (rows 260-375,
    columns 350-899). KITTI's cameras are mounted 1.65 m above the road (Geiger et al., the
-   setup page); depths shrunk by the 12 % that would make the poses right would put the
-   road about 1.47 m down.
+   setup page), so a measured height near it says the calibration's scale is right.
 3. The PnP steps chained into a trajectory of all 51 frames: ATE against the ground truth with
    SE3 and Sim3 alignment (Umeyama, as evo does), and the Sim3 scale. With `--est FILE` (a
    TUM trajectory, e.g. densa's trajectory.tum), the same for that trajectory, and its ATE
    against the OpenCV one.
 
-Measured 2026-12-17 (eleventh session): PnP ratio median 1.139 over frames 0, 5, ..., 45;
-camera height 1.63-1.75 m (mean 1.67) over frames 0, 5, ..., 50; the chained OpenCV odometry
-2.00 m SE3 and 0.185 m Sim3 with scale 0.876 (it runs 12.9 % longer than the ground truth).
-Images and calibration agree with KITTI's mounting height; the poses are about 12-14 % short.
+The figures it gives on the snippet, and what they say about its poses, are in
+docs/experiments.md ("KITTI").
 
 Usage: python3 tools/kitti_scale_check.py [DIR] [--est trajectory.tum]
 (needs numpy and opencv-python-headless; DIR defaults to the snippet in ../shared/data)

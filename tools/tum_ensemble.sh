@@ -1,11 +1,10 @@
 #!/usr/bin/env bash
 # The TUM fr1/rpy figures at three rolling-shutter readouts (29, 30, 31 ms), rgbd and mono.
 #
-# A single run is deterministic but chaotic: a change far below anything visible (a 1e-3 px
-# change of the rectification map) moved mono from 26.6 to 31.1 mm. Judge a change that is
-# not bit-identical by all six runs, not by one; three readouts can still mislead (rgbd's
-# reuse tolerance 0.05 gave 13.8 / 14.1 / 15.6 mm at 29 / 30 / 31 ms but 15.9 / 20.3 / 15.5 /
-# 17.0 mm at 28 / 29.5 / 30.5 / 32 ms), so READOUTS widens it.
+# A single run is deterministic but chaotic: a change far below anything visible (1e-3 px in
+# the rectification map) can move mono by several millimetres. Judge a change that is not
+# bit-identical by all six runs, not by one; three readouts can still mislead, so READOUTS
+# widens the ensemble (examples of both in docs/experiments.md).
 #
 # Usage: [READOUTS="0.028 0.029 ..."] [MODES="rgbd"] tools/tum_ensemble.sh [DATA_DIR] [OUT_DIR]
 # (after `cargo build --release`)

@@ -24,18 +24,17 @@
 //! - `corr_pool_fmap`, `corr_alt`: the feature pyramid of the chunk's frames and the
 //!   on-the-fly lookup (no volume).
 //!
-//! ## Why the texture kernel on lavapipe (llvmpipe, Mesa 22.3.6, LLVM 15, measured)
+//! ## Why the texture kernel on lavapipe (llvmpipe)
 //! llvmpipe runs a workgroup's invocations as SIMD lanes (8 with AVX2). Every storage-buffer
 //! load becomes a loop over the lanes with a bounds-check branch per component, whether the
 //! address is uniform or not (workgroup memory too, hence slow shared-memory tiling), while a
 //! `textureLoad` is a branchless gather and a `subgroupBroadcast` from a constant lane is one
-//! shuffle. GFLOP per CPU-second of the volume (1 edge, 30×40, D = 128, 2-core VM; the
-//! per-CPU-second figure cancels other load on the machine; GFLOP/s with both cores free is
-//! about twice it): `Block4x4` 0.41, `Rows8x4` 0.57, `Rows8x4` reading a texture 3.85, plus the
-//! row broadcast 6.2, 16 rows × 4 columns 8.1, 32 × 4 9.4, 32 × 8 11.3 (generated code),
-//! 64 × 8 11.3; this shader 10.2 (a local array in the store doubled the time: scratch
-//! memory). With no fetches at all the 32 × 4 arithmetic alone reaches 15: the accumulators
-//! (one AVX register per output and lane) spill, so larger blocks stop paying.
+//! shuffle. So the texture kernel reads its features through a texture and fetches each row
+//! once per subgroup; it keeps its accumulators in registers (a local array would go to
+//! scratch memory), and its block of 32 × 8 outputs is about where the accumulators (one AVX
+//! register per output and lane) start to spill. The kernels' throughput on lavapipe, shape by
+//! shape, is in `docs/experiments.md` ("Kernels and networks"); `densa bench corr` measures it
+//! (`volume_sweep`).
 //!
 //! ## Storage
 //! Every level is an `array<u32>` of rows `[E·P, row_words]`: f32 bits
@@ -79,10 +78,10 @@ pub const VOLUME_BLOCK: u32 = 4;
 /// `shaders/corr_volume.wgsl`.
 pub const ROWS_BLOCK: u32 = 8;
 /// Default workgroup `[WG_X, WG_Y]` of [`VolumeKernelKind::Block4x4`] (tile 32×32 outputs),
-/// for GPUs; not tuned on one (no discrete GPU was available).
+/// for GPUs; an untuned, conventional 64-invocation shape.
 pub const DEFAULT_VOLUME_WORKGROUP: [u32; 2] = [8, 8];
 /// Default workgroup of [`VolumeKernelKind::Rows8x4`] (on CPU adapters without subgroups),
-/// the fastest shape measured for it on lavapipe (`densa bench corr`, `volume_sweep`).
+/// its fastest shape on lavapipe (`densa bench corr`, `volume_sweep`).
 pub const DEFAULT_CPU_VOLUME_WORKGROUP: [u32; 2] = [64, 1];
 /// Rows per invocation of `corr_volume_tex` (shared by the subgroup). Keep in sync with
 /// `TEX_ROWS` in `shaders/corr_volume_tex.wgsl`.
@@ -94,8 +93,8 @@ pub const TEX_COLS: u32 = 8;
 /// it needs at least, and the multiple `WG_X` must be. Keep in sync with `BCAST_LANES` in
 /// `shaders/corr_volume_tex.wgsl`.
 pub const TEX_BCAST_LANES: u32 = 8;
-/// Default workgroup of [`VolumeKernelKind::TexRows32x8`], the fastest measured on lavapipe
-/// (`[8, 1]`, `[16, 1]`, `[32, 1]` within noise; 16 kept).
+/// Default workgroup of [`VolumeKernelKind::TexRows32x8`]: on lavapipe `[8, 1]`, `[16, 1]`
+/// and `[32, 1]` run equally fast (`densa bench corr`, `volume_sweep`).
 pub const DEFAULT_TEX_VOLUME_WORKGROUP: [u32; 2] = [16, 1];
 /// Keep in sync with `CORR_POOL_WG_SIZE` in `shaders/corr_pool.wgsl`.
 const POOL_WG_SIZE: u32 = 64;
@@ -121,9 +120,9 @@ pub enum VolumeStorage {
     Clone, Copy, Debug, Default, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize,
 )]
 pub enum VolumeKernelKind {
-    /// The adapter's default: [`Self::Rows8x4`] with [`DEFAULT_CPU_VOLUME_WORKGROUP`] on CPU
-    /// adapters (lavapipe / llvmpipe, where it was measured fastest), [`Self::Block4x4`] with
-    /// [`DEFAULT_VOLUME_WORKGROUP`] elsewhere.
+    /// The adapter's default ([`Self::resolve`]): on CPU adapters (lavapipe / llvmpipe)
+    /// [`Self::TexRows32x8`] where [`tex_kernel_supported`] and [`Self::Rows8x4`] otherwise;
+    /// [`Self::Block4x4`] with [`DEFAULT_VOLUME_WORKGROUP`] on other adapters.
     #[default]
     Auto,
     /// `corr_volume`: 4×4 outputs per invocation, workgroup `[WG_X, WG_Y]` any shape.

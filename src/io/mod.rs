@@ -344,8 +344,7 @@ pub const PREFETCH_FRAMES: usize = 4;
 /// parallel loops split their work evenly between the cores, so a worker that the loader
 /// preempts holds up the whole loop while the other core waits; at the lowest priority the
 /// loader runs in the gaps between the loops instead (and at full speed whenever the consumer
-/// waits for a frame). TUM fr1/rpy rgbd on 2 cores, five and six interleaved runs: wall time
-/// 0.905 and 0.945 of the run at normal priority (median ratios), CPU time 0.945 and 0.972.
+/// waits for a frame). The effect on the run time is in `docs/experiments.md`.
 pub const LOADER_NICE: i32 = 19;
 
 /// Lowers the calling thread's scheduling priority to [`LOADER_NICE`] (Linux only, where the

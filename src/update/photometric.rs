@@ -1,5 +1,5 @@
 //! Photometric sub-pixel refinement of a flow at full resolution (the finer level the
-//! weight-free operator may use, issue 5 item 2).
+//! weight-free operator may use).
 //!
 //! For a grid cell `(x, y)` with stride `s`, the source patch is the `s x s` block of image
 //! pixels `[s·x, s·x + s) x [s·y, s·y + s)`, whose centre `(s·x + (s−1)/2, ...)` is where
@@ -336,7 +336,7 @@ mod tests {
         let start = [cx as f32 + 0.1, cy as f32 + 0.05];
         let r = refine_cell(&source, &target, s, cx, cy, start, 6).expect("textured, inside");
         // Bilinear interpolation of the target biases LK by a few hundredths of a pixel on
-        // this texture (measured 0.016 px): 5e-3 cells is 0.04 px, against a 1.5 px shift.
+        // this texture: 5e-3 cells is 0.04 px, against a 1.5 px shift.
         assert!(
             (r.coord[0] - truth[0]).abs() < 5e-3,
             "{:?} vs {truth:?}",
