@@ -12,7 +12,7 @@
 //!   [`cnet`] (hidden-state init and context), [`update`] (ConvGRU step with the pooling
 //!   across edges that share a source frame inside the model); [`droid`] opens all three from
 //!   a weights folder written by `tools/droid_export/droid_export.py`. The engine's learned
-//!   operator is [`crate::update::learned`]; [`bench`](mod@bench) is `densa bench net`.
+//!   operator is [`crate::update::learned`]; `densa bench net` is [`crate::app::bench::net`].
 
 pub mod cnet;
 pub mod droid;
