@@ -552,15 +552,13 @@ impl Rounds {
                 kf.disp
                     .copy_from_slice(&problem.disps[a * hw..(a + 1) * hw]);
             }
-            // Depths are now estimated by BA wherever an edge saw them with some confidence,
-            // so those cells take part in tracking from now on: in RGB-D mode too, where the
-            // cells without a sensor value (holes, and the depth edges `grid_disp` leaves out)
-            // carry much of the texture (TUM fr1/rpy rgbd: 41.6 mm with them left out). A cell
-            // no edge saw keeps its filled-in guess and stays unknown, except in mono, where
-            // every cell joins (measured: sim 40 frames 160x120, prior 11.6 → 2.3 mm and rgbd
-            // 4.5 → 2.7 mm with the rule; sim demo stereo 5.0 → 3.3 mm; TUM fr1/rpy mono
-            // 26.3 → 39.0 mm with it, so mono keeps all cells). Prior mode's robust scale fit
-            // still reads only the cells its depth map covered ([`Self::carried_disp`]).
+            // Depths are estimated by BA wherever an edge saw them with some confidence, so
+            // those cells take part in tracking from here on: in RGB-D mode too, where the
+            // cells without a sensor value (holes, and the depth edges the grid depth leaves
+            // out) carry much of the texture. A cell no edge saw keeps its filled-in guess and
+            // stays unknown, except in mono, where every cell joins (the figures behind both
+            // rules: docs/experiments.md). Prior mode's robust scale fit still reads only the
+            // cells its depth map covered (`depth_init::carried_disp`).
             let all_cells = setup.mode == SlamMode::Mono;
             for (e, edge) in edges.iter().enumerate() {
                 let kf = &mut video[kfs[edge.source]];

@@ -1,9 +1,9 @@
 //! Reuse of the update operator's per-pixel outputs between update rounds of the windowed BA.
 //!
 //! A frontend round re-evaluates every edge of the window, but most of its pixels barely move
-//! between rounds: on TUM fr1/rpy (rgbd, 120 frames) 94–99 % of an old edge's pixels reproject
-//! within 0.05 grid cells of where they did in the previous round, while a few pixels (depth
-//! edges, newly seen cells) move by cells. For an operator whose output at a pixel depends
+//! between rounds: nearly all of an old edge's pixels reproject within a few hundredths of a
+//! grid cell of where they did in the previous round, while a few pixels (depth edges, newly
+//! seen cells) move by cells (the measured fractions: docs/experiments.md). For an operator whose output at a pixel depends
 //! only on that pixel's correlation window, its reprojection and the edge's two images
 //! ([`crate::update::UpdateOperator::pixelwise`]; the weight-free operator), the absolute
 //! target `x* = coords + Δ` found from a reprojection `q` is the same match when the
@@ -24,10 +24,10 @@
 //! between two keyframes that can still take part in a BA ([`TargetCache::retain_between`]:
 //! not yet frozen out of the keyframe buffer), so an edge that left the frontend's window keeps
 //! its outputs for the global backend, whose first round then evaluates only the pixels that
-//! moved since (TUM fr1/rpy rgbd: the backend 1.06–1.22 → 0.77–0.84 s). Its size is bounded by
+//! moved since. Its size is bounded by
 //! the edges among the buffer's keyframes (about 34 kB per edge at a 40 x 30 grid); tracking a
-//! frame uses a cache of its own for the rounds of that call. Measured on TUM fr1/rpy (rgbd, 120 frames): 88 % of the BA rounds'
-//! pixel outputs and 54 % of the tracking rounds' are reused.
+//! frame uses a cache of its own for the rounds of that call. `summary.json` reports the
+//! fractions reused (`reused_output_fraction`, `tracking_reused_output_fraction`).
 //! Deterministic: entries are found by key, never iterated in hash order.
 
 use std::collections::HashMap;

@@ -196,9 +196,8 @@ impl Tracker {
             iterations: setup.tuning.track_ba_iters,
             ..rounds.ba_config(setup)
         };
-        // Outputs are reused between this call's rounds only: carrying the tracking's outputs
-        // into the refill's re-tracking was measured to cost accuracy (TUM fr1/rpy rgbd 14.8
-        // → 15.3 mm), reusing them within the rounds of one call does not.
+        // Outputs are reused between this call's rounds only, never carried into the refill's
+        // re-tracking of the same frame (docs/experiments.md).
         let reuse_outputs = rounds.reuses_outputs(setup);
         let mut cache = target_cache::TargetCache::new(setup.reuse_tol_cells() as f32);
         let keys: Vec<EdgeKey> = (0..n_edges)
