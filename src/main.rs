@@ -5,12 +5,12 @@
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use densa::Trajectory;
+use densa::app::{RunOptions, run_dense};
 use densa::eval::{Alignment, EvalOptions};
 use densa::gpu::{BackendRequest, GpuOptions};
 use densa::io::ply::{PointCloud, write_ply};
 use densa::sim::{SimConfig, SimDataset, SimPath, SimScene};
 use densa::slam::SlamMode;
-use densa::slam::output::{RunOptions, run_dataset};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::PathBuf;
 use std::time::Instant;
@@ -348,7 +348,7 @@ fn dispatch(cli: &Cli) -> Result<()> {
 }
 
 /// `--backend` and `--adapter` for the SLAM system (resolved in
-/// `densa::slam::output::resolve_run_backend`).
+/// `densa::app::resolve_run_backend`).
 struct BackendChoice {
     request: BackendRequest,
     adapter: Option<String>,
@@ -517,7 +517,7 @@ fn run_and_report(
         adapter: backend.adapter.clone(),
         prior,
     };
-    let (summary, _) = run_dataset(dataset, &options, |_| bar.inc(1))?;
+    let (summary, _) = run_dense(dataset, &options, |_| bar.inc(1))?;
     bar.finish_and_clear();
     print!("{}", summary.to_table());
     out!("outputs in {}", out.display());

@@ -418,9 +418,9 @@ fn missing_library_child() {
 
 /// A short `sim` run with the learned operator on the tiny random-init weights.
 fn learned_sim_run(weights: &Path) -> Result<(Vec<[f64; 8]>, tempfile::TempDir), String> {
+    use densa::app::run_dense;
     use densa::sim::SimConfig;
     use densa::slam::SlamMode;
-    use densa::slam::output::run_dataset;
     let dataset = common::sim_dataset(
         SimConfig {
             width: 128,
@@ -437,7 +437,7 @@ fn learned_sim_run(weights: &Path) -> Result<(Vec<[f64; 8]>, tempfile::TempDir),
     config.update.threads = Some(1);
     let dir = tempfile::tempdir().unwrap();
     let options = common::run_options(SlamMode::Rgbd, config, dir.path(), "cpu");
-    run_dataset(&dataset, &options, |_| {}).map_err(|e| e.to_string())?;
+    run_dense(&dataset, &options, |_| {}).map_err(|e| e.to_string())?;
     let traj = densa::Trajectory::read_tum(&dir.path().join("trajectory.tum")).unwrap();
     let text = std::fs::read_to_string(dir.path().join("trajectory.tum")).unwrap();
     let rows: Vec<[f64; 8]> = text

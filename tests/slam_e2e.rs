@@ -5,13 +5,13 @@
 
 mod common;
 
+use densa::app::{RunOptions, run_dense};
 use densa::config::SlamConfig;
 use densa::io::Dataset;
 use densa::sim::{SimConfig, SimDataset, SimScene};
-use densa::slam::output::{RunOptions, run_dataset};
 use densa::slam::{Slam, SlamMode};
 
-fn sim_run(mode: SlamMode, frames: usize) -> (densa::slam::output::RunSummary, tempfile::TempDir) {
+fn sim_run(mode: SlamMode, frames: usize) -> (densa::app::DenseRunSummary, tempfile::TempDir) {
     sim_run_with(mode, frames, |_| {})
 }
 
@@ -19,7 +19,7 @@ fn sim_run_with(
     mode: SlamMode,
     frames: usize,
     tweak: impl FnOnce(&mut SlamConfig),
-) -> (densa::slam::output::RunSummary, tempfile::TempDir) {
+) -> (densa::app::DenseRunSummary, tempfile::TempDir) {
     sim_run_full(mode, frames, tweak, None)
 }
 
@@ -30,7 +30,7 @@ fn sim_run_full(
     frames: usize,
     tweak: impl FnOnce(&mut SlamConfig),
     prior: Option<densa::prior::PriorSpec>,
-) -> (densa::slam::output::RunSummary, tempfile::TempDir) {
+) -> (densa::app::DenseRunSummary, tempfile::TempDir) {
     let dataset = common::sim_dataset(
         SimConfig {
             width: 160,
@@ -47,7 +47,7 @@ fn sim_run_full(
         prior,
         ..common::run_options(mode, config, dir.path(), "cpu")
     };
-    let (summary, _) = run_dataset(&dataset, &options, |_| {}).unwrap();
+    let (summary, _) = run_dense(&dataset, &options, |_| {}).unwrap();
     (summary, dir)
 }
 
@@ -111,9 +111,9 @@ fn refill_retracks_non_keyframes_against_the_refined_map() {
     let (a, b) = (with.accuracy.unwrap(), without.accuracy.unwrap());
     println!(
         "mono sim ATE (Sim3): refill {:.4} m, tracked poses kept {:.4} m; refill {:.3} s",
-        a.ate_rmse_m, b.ate_rmse_m, with.stages.refill
+        a.ate_rmse_m, b.ate_rmse_m, with.stats.stages.refill
     );
-    assert!(with.stages.refill > 0.0 && without.stages.refill == 0.0);
+    assert!(with.stats.stages.refill > 0.0 && without.stats.stages.refill == 0.0);
     assert!(
         a.ate_rmse_m < 0.7 * b.ate_rmse_m,
         "refill {} m vs {} m",
@@ -122,7 +122,7 @@ fn refill_retracks_non_keyframes_against_the_refined_map() {
     );
     // A cap of zero pending frames turns it off as well.
     let (capped, _d3) = sim_run_with(SlamMode::Mono, 40, |c| c.system.refill_max_pending = 0);
-    assert_eq!(capped.stages.refill, 0.0, "nothing waits");
+    assert_eq!(capped.stats.stages.refill, 0.0, "nothing waits");
     assert_eq!(
         capped.accuracy.unwrap().ate_rmse_m,
         b.ate_rmse_m,
@@ -138,15 +138,18 @@ fn backend_proximity_edges_are_added_and_keep_accuracy() {
         c.filter.thresh_px = 0.5;
     });
     println!("{}", s.to_table());
-    println!("proximity edges: {}", s.backend_proximity_edges);
+    println!("proximity edges: {}", s.stats.backend_proximity_edges);
     assert!(s.keyframes > 6, "only {} keyframes", s.keyframes);
-    assert!(s.backend_proximity_edges > 0, "no proximity edge was added");
+    assert!(
+        s.stats.backend_proximity_edges > 0,
+        "no proximity edge was added"
+    );
     assert_eq!(s.tracked_frames, 48);
     let a = s.accuracy.unwrap();
     assert!(a.ate_rmse_m < 0.01, "rgbd sim ATE {} m", a.ate_rmse_m);
     // Off by default: none.
     let (s, _dir) = sim_run_with(SlamMode::Rgbd, 12, |c| c.filter.thresh_px = 0.5);
-    assert_eq!(s.backend_proximity_edges, 0);
+    assert_eq!(s.stats.backend_proximity_edges, 0);
 }
 
 /// The backend also runs during the run, every `backend.every` keyframes (default half the
@@ -166,12 +169,12 @@ fn periodic_global_passes_run_during_the_run() {
     println!(
         "{} keyframes; passes {} / {}; ATE {:.5} / {:.5} m; backend {:.3} / {:.3} s",
         periodic.keyframes,
-        periodic.backend_passes,
-        end_only.backend_passes,
+        periodic.stats.backend_passes,
+        end_only.stats.backend_passes,
         a.ate_rmse_m,
         b.ate_rmse_m,
-        periodic.stages.backend,
-        end_only.stages.backend
+        periodic.stats.stages.backend,
+        end_only.stats.stages.backend
     );
     assert!(
         periodic.keyframes >= 10,
@@ -179,8 +182,8 @@ fn periodic_global_passes_run_during_the_run() {
         periodic.keyframes
     );
     // Every 3 keyframes (half the buffer of 6), and the final pass.
-    assert_eq!(periodic.backend_passes, periodic.keyframes / 3 + 1);
-    assert_eq!(end_only.backend_passes, 1);
+    assert_eq!(periodic.stats.backend_passes, periodic.keyframes / 3 + 1);
+    assert_eq!(end_only.stats.backend_passes, 1);
     assert!(a.ate_rmse_m < 0.01, "rgbd sim ATE {} m", a.ate_rmse_m);
     // The passes moved keyframes that the final pass no longer reaches.
     let read =
@@ -189,7 +192,7 @@ fn periodic_global_passes_run_during_the_run() {
     // The default buffer (512) is far longer than these sequences: the end only.
     let (s, _d3) = sim_run_with(SlamMode::Rgbd, 12, |c| c.filter.thresh_px = 0.5);
     assert!(s.keyframes >= 2);
-    assert_eq!(s.backend_passes, 1);
+    assert_eq!(s.stats.backend_passes, 1);
 }
 
 #[test]
@@ -204,7 +207,7 @@ fn runs_are_deterministic() {
 fn sim_run_prior(
     method: densa::prior::ScaleMethod,
     frames: usize,
-) -> (densa::slam::output::RunSummary, tempfile::TempDir) {
+) -> (densa::app::DenseRunSummary, tempfile::TempDir) {
     let prior = densa::prior::PriorSpec {
         depth_model: densa::prior::ModelSpec::Simulated { seed: 1 },
         metric_model: None,
@@ -228,7 +231,7 @@ fn sim_prior_mode_within_twice_rgbd() {
     let (review, _) = sim_run_prior(densa::prior::ScaleMethod::Review, frames);
     println!("{}", robust.to_table());
     check_outputs(dir.path(), frames);
-    let ate = |s: &densa::slam::output::RunSummary| s.accuracy.as_ref().unwrap().ate_rmse_m;
+    let ate = |s: &densa::app::DenseRunSummary| s.accuracy.as_ref().unwrap().ate_rmse_m;
     println!(
         "sim {frames} frames SE3 ATE: rgbd {:.4} m | prior robust {:.4} m | prior review {:.4} m",
         ate(&rgbd),
@@ -289,7 +292,7 @@ fn prior_mode_needs_a_depth_model() {
     assert!(err.to_string().contains("with_prior"), "{err}");
     let dir = tempfile::tempdir().unwrap();
     let options = common::run_options(SlamMode::Prior, SlamConfig::default(), dir.path(), "cpu");
-    let err = run_dataset(&ds, &options, |_| {}).expect_err("no depth model");
+    let err = run_dense(&ds, &options, |_| {}).expect_err("no depth model");
     assert!(err.to_string().contains("--depth-model"), "{err}");
 }
 
@@ -315,14 +318,14 @@ fn shared_run(
     format: densa::io::DatasetFormat,
     mode: SlamMode,
     config: SlamConfig,
-) -> Option<(densa::slam::output::RunSummary, tempfile::TempDir)> {
+) -> Option<(densa::app::DenseRunSummary, tempfile::TempDir)> {
     let dir = common::data_root(test)?.join(sub);
     let probe = densa::io::open_dataset(&dir, format, &Default::default()).unwrap();
     let (w, h) = probe.image_size();
     let ds = densa::io::open_dataset(&dir, format, &config.input.load_options(w, h)).unwrap();
     let out = tempfile::tempdir().unwrap();
     let options = common::run_options(mode, config, out.path(), "cpu");
-    let (s, _) = run_dataset(ds.as_ref(), &options, |_| {}).unwrap();
+    let (s, _) = run_dense(ds.as_ref(), &options, |_| {}).unwrap();
     println!("{}", s.to_table());
     Some((s, out))
 }
@@ -474,7 +477,7 @@ fn keyframe_memory_is_bounded_with(edges: densa::config::FrontendEdges) {
         config.frontend.edges = edges;
         let dir = tempfile::tempdir().unwrap();
         let options = common::run_options(SlamMode::Rgbd, config, dir.path(), "cpu");
-        run_dataset(&ds, &options, |_| {}).unwrap().0
+        run_dense(&ds, &options, |_| {}).unwrap().0
     };
     let short = run(60);
     let long = run(600);
@@ -494,26 +497,26 @@ fn keyframe_memory_is_bounded_with(edges: densa::config::FrontendEdges) {
     let cells = 16 * 12;
     let frozen_bytes = cells * (8 + 1 + 3);
     let record_bytes = 128;
-    let allowed = short.keyframe_memory_bytes
+    let allowed = short.stats.keyframe_memory_bytes
         + (long.keyframes - short.keyframes) * frozen_bytes
         + (long.frames - short.frames) * record_bytes;
     println!(
         "{edges:?}: keyframe memory: {} B after {} frames ({} keyframes), {} B after {} ({} keyframes); peak RSS {:?}",
-        short.keyframe_memory_bytes,
+        short.stats.keyframe_memory_bytes,
         short.frames,
         short.keyframes,
-        long.keyframe_memory_bytes,
+        long.stats.keyframe_memory_bytes,
         long.frames,
         long.keyframes,
         long.peak_rss_bytes
     );
     assert!(
-        long.keyframe_memory_bytes <= allowed,
+        long.stats.keyframe_memory_bytes <= allowed,
         "{} bytes after {} frames vs {} allowed ({} after {})",
-        long.keyframe_memory_bytes,
+        long.stats.keyframe_memory_bytes,
         long.frames,
         allowed,
-        short.keyframe_memory_bytes,
+        short.stats.keyframe_memory_bytes,
         short.frames
     );
 }
@@ -578,7 +581,7 @@ fn a_failure_midway_leaves_a_partial_trajectory() {
     };
     let dir = tempfile::tempdir().unwrap();
     let options = common::run_options(SlamMode::Rgbd, common::sim_slam_config(), dir.path(), "cpu");
-    let (summary, _) = run_dataset(&ds, &options, |_| {}).unwrap();
+    let (summary, _) = run_dense(&ds, &options, |_| {}).unwrap();
     assert!(summary.partial);
     let reason = summary.stop_reason.clone().unwrap();
     assert!(
@@ -608,9 +611,9 @@ fn rolling_shutter_rectification_beats_ignoring_it() {
         config.system.rolling_shutter = rectify;
         let dir = tempfile::tempdir().unwrap();
         let options = common::run_options(SlamMode::Rgbd, config, dir.path(), "cpu");
-        let (summary, _) = run_dataset(&dataset, &options, |_| {}).unwrap();
+        let (summary, _) = run_dense(&dataset, &options, |_| {}).unwrap();
         // The summary says whether (and for which readout) the frames were rectified.
-        match summary.rolling_shutter_readout_s {
+        match summary.stats.rolling_shutter_readout_s {
             Some(r) => assert!(rectify && (r - RS_TEST_READOUT_S).abs() < 1e-12, "{r}"),
             None => assert!(!rectify),
         }
@@ -645,7 +648,7 @@ fn rolling_shutter_sim(frames: usize) -> SimDataset {
 }
 
 /// Preparing the next frame while the current one is finished ([`Slam::track_ahead`], as
-/// `run_dataset` does) gives the same trajectory, to the bit, as tracking the frames one by
+/// `run_dense` does) gives the same trajectory, to the bit, as tracking the frames one by
 /// one: with rolling-shutter frames, whose predicted velocity the preparation must use, and
 /// several keyframes.
 #[test]
@@ -655,7 +658,7 @@ fn preparing_the_next_frame_ahead_gives_the_same_trajectory() {
     config.filter.thresh_px = 0.5;
     let dir = tempfile::tempdir().unwrap();
     let options = common::run_options(SlamMode::Rgbd, config.clone(), dir.path(), "cpu");
-    let (summary, ahead) = run_dataset(&dataset, &options, |_| {}).unwrap();
+    let (summary, ahead) = run_dense(&dataset, &options, |_| {}).unwrap();
     let mut slam = Slam::new(
         config,
         SlamMode::Rgbd,
@@ -668,7 +671,7 @@ fn preparing_the_next_frame_ahead_gives_the_same_trajectory() {
         slam.track(&dataset.frame(i).unwrap()).unwrap();
     }
     let one_by_one = slam.finish().unwrap();
-    assert!(summary.rolling_shutter_readout_s.is_some());
+    assert!(summary.stats.rolling_shutter_readout_s.is_some());
     assert_eq!(summary.tracked_frames, 30);
     assert!(summary.keyframes >= 4, "{} keyframes", summary.keyframes);
     assert_eq!(ahead.trajectory, one_by_one.trajectory);
@@ -698,15 +701,18 @@ fn chunked_ba_rounds_give_the_same_trajectory() {
 fn reused_operator_outputs_keep_the_accuracy() {
     let (every, _d1) = sim_run_with(SlamMode::Rgbd, 40, |c| c.system.reuse_tol_cells = Some(0.0));
     let (reused, _d2) = sim_run(SlamMode::Rgbd, 40);
-    let ate = |s: &densa::slam::output::RunSummary| s.accuracy.as_ref().unwrap().ate_rmse_m;
-    let fraction = reused.reused_output_fraction.unwrap();
+    let ate = |s: &densa::app::DenseRunSummary| s.accuracy.as_ref().unwrap().ate_rmse_m;
+    let fraction = reused.stats.reused_output_fraction.unwrap();
     println!(
         "every pixel: {:.4} m; reused ({:.1} %): {:.4} m",
         ate(&every),
         1e2 * fraction,
         ate(&reused)
     );
-    assert_eq!(every.reused_output_fraction, None, "0 turns reuse off");
+    assert_eq!(
+        every.stats.reused_output_fraction, None,
+        "0 turns reuse off"
+    );
     assert!(fraction > 0.5, "reused fraction {fraction}");
     assert!(
         ate(&reused) < 1.5 * ate(&every) + 1e-3,
@@ -732,15 +738,19 @@ fn redundant_keyframes_are_removed_and_their_frames_keep_poses() {
     println!("{}", s.to_table());
     println!(
         "removed {} keyframes: {} kept (without removal {}); ATE {:.5} / {:.5} m",
-        s.removed_keyframes,
+        s.stats.removed_keyframes,
         s.keyframes,
         off.keyframes,
         s.accuracy.as_ref().unwrap().ate_rmse_m,
         off.accuracy.as_ref().unwrap().ate_rmse_m
     );
     check_outputs(dir.path(), 40);
-    assert_eq!(off.removed_keyframes, 0, "off by default");
-    assert!(s.removed_keyframes >= 2, "{} removed", s.removed_keyframes);
+    assert_eq!(off.stats.removed_keyframes, 0, "off by default");
+    assert!(
+        s.stats.removed_keyframes >= 2,
+        "{} removed",
+        s.stats.removed_keyframes
+    );
     let kf = densa::Trajectory::read_tum(&dir.path().join("keyframes.tum")).unwrap();
     assert_eq!(kf.len(), s.keyframes);
     assert_eq!(s.tracked_frames, 40);
@@ -752,7 +762,11 @@ fn redundant_keyframes_are_removed_and_their_frames_keep_poses() {
         c.video.buffer = 6;
     });
     check_outputs(gdir.path(), 40);
-    assert!(g.removed_keyframes >= 1, "{} removed", g.removed_keyframes);
+    assert!(
+        g.stats.removed_keyframes >= 1,
+        "{} removed",
+        g.stats.removed_keyframes
+    );
     assert!(g.accuracy.unwrap().ate_rmse_m < 0.015);
 }
 
@@ -769,12 +783,12 @@ fn warm_up_pass_runs_once_over_the_first_keyframes() {
     let (off, d2) = sim_run_with(SlamMode::Mono, 30, low);
     println!(
         "warm-up over {:?} keyframes; Sim3 ATE {:.5} / {:.5} m without",
-        on.warm_up_keyframes,
+        on.stats.warm_up_keyframes,
         on.accuracy.as_ref().unwrap().ate_rmse_m,
         off.accuracy.as_ref().unwrap().ate_rmse_m
     );
-    assert_eq!(on.warm_up_keyframes, Some(5));
-    assert_eq!(off.warm_up_keyframes, None);
+    assert_eq!(on.stats.warm_up_keyframes, Some(5));
+    assert_eq!(off.stats.warm_up_keyframes, None);
     let read =
         |d: &tempfile::TempDir| std::fs::read_to_string(d.path().join("keyframes.tum")).unwrap();
     assert_ne!(read(&d1), read(&d2), "the warm-up pass changed nothing");

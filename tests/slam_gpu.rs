@@ -9,9 +9,9 @@
 
 mod common;
 
+use densa::app::{DenseRunSummary, resolve_run_backend, run_dense};
 use densa::sim::SimConfig;
 use densa::slam::SlamMode;
-use densa::slam::output::{RunSummary, resolve_run_backend, run_dataset};
 
 /// Frames of the short run (lavapipe runs the correlation lookups about 25x slower than the
 /// CPU backend, so the run stays short).
@@ -32,7 +32,7 @@ const POSE_TOL_M: f64 = 1e-4;
 /// `tests/slam_e2e.rs`).
 const ATE_MAX_M: f64 = 0.01;
 
-fn sim_rgbd(backend: &str) -> (RunSummary, densa::Trajectory) {
+fn sim_rgbd(backend: &str) -> (DenseRunSummary, densa::Trajectory) {
     let dataset = common::sim_dataset(
         SimConfig {
             width: 160,
@@ -50,7 +50,7 @@ fn sim_rgbd(backend: &str) -> (RunSummary, densa::Trajectory) {
         dir.path(),
         backend,
     );
-    let (summary, _) = run_dataset(&dataset, &options, |_| {}).unwrap();
+    let (summary, _) = run_dense(&dataset, &options, |_| {}).unwrap();
     let traj = densa::Trajectory::read_tum(&dir.path().join("trajectory.tum")).unwrap();
     let json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.path().join("summary.json")).unwrap())
@@ -85,8 +85,8 @@ fn gpu_backend_tracks_like_the_cpu_and_repeats() {
         "the run must exercise the frontend and backend BA ({} keyframes)",
         g.keyframes
     );
-    assert!(g.stages.frontend > 0.0 && g.stages.backend > 0.0);
-    let ate = |s: &RunSummary| s.ate_rmse_m.expect("sim has ground truth");
+    assert!(g.stats.stages.frontend > 0.0 && g.stats.stages.backend > 0.0);
+    let ate = |s: &DenseRunSummary| s.ate_rmse_m.expect("sim has ground truth");
     let (ate_c, ate_g) = (ate(c), ate(g));
     println!("ATE cpu {ate_c:.6} m, gpu {ate_g:.6} m");
     assert!(ate_g < ATE_MAX_M, "gpu ATE {ate_g} m");

@@ -1,4 +1,20 @@
-//! The application layer: what the `densa` command runs on top of the engine. Benchmarks of
-//! the kernels and networks ([`bench`]).
+//! The application layer: what the `densa` command runs on top of the engine. It depends on
+//! the engine, never the reverse.
+//!
+//! A run ([`run::run_dataset`]) reads a dataset's frames, feeds them to a [`Pipeline`] (frames
+//! in, with one frame of look-ahead; poses, keyframes, points and the pipeline's own statistics
+//! out) and writes `trajectory.tum`, `keyframes.tum`, `points.ply` and `summary.json`
+//! ([`summary::RunSummary`]). The dense system is the pipeline `densa run` uses
+//! ([`dense::DensePipeline`], [`dense::run_dense`]). Benchmarks of the kernels and networks
+//! are in [`bench`].
 
 pub mod bench;
+pub mod dense;
+pub mod pipeline;
+pub mod run;
+pub mod summary;
+
+pub use dense::{DensePipeline, DenseRunSummary, DenseStats, RunOptions, run_dense};
+pub use pipeline::{Pipeline, PipelineOutput, PipelineStats};
+pub use run::{RunError, resolve_run_backend, run_dataset, write_outputs};
+pub use summary::{AccuracySummary, RunSummary, peak_rss_bytes};

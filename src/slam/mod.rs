@@ -75,7 +75,7 @@
 //! ## Backends
 //! On the CPU backend every BA is [`crate::ba::solve`] (f64) and every correlation lookup
 //! [`CpuCorr::lookup_alt_into`]. With a GPU context ([`Slam::set_gpu`], chosen from
-//! `--backend` by [`output::resolve_run_backend`]) the same problems go to
+//! `--backend` by the application layer) the same problems go to
 //! [`crate::ba::gpu::solve_with`] (f32 kernels, pose system in f64 on the host) and to
 //! [`crate::corr::GpuCorr`]'s on-the-fly lookup; features, the update operator and the graph
 //! logic stay on the CPU. Both backends are deterministic; they agree to f32 rounding
@@ -96,7 +96,6 @@
 //! and after [`SystemTuning::max_lost_frames`] lost frames in a row the run stops with the
 //! trajectory so far marked partial.
 
-pub mod output;
 pub mod rolling_shutter;
 pub mod stereo_init;
 pub mod target_cache;

@@ -156,8 +156,8 @@ pub fn run_options(
     config: densa::config::SlamConfig,
     out: &std::path::Path,
     backend: &str,
-) -> densa::slam::output::RunOptions {
-    densa::slam::output::RunOptions {
+) -> densa::app::RunOptions {
+    densa::app::RunOptions {
         mode,
         config,
         out: out.to_path_buf(),

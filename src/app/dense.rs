@@ -1,0 +1,228 @@
+//! The dense system ([`crate::slam::Slam`]) as a [`Pipeline`], and the run `densa run` and
+//! `densa demo` make with it ([`run_dense`]).
+//!
+//! Each frame goes to [`Slam::track_ahead`] with the next one, so that the next frame is
+//! prepared while the current one is finished; the trajectory is the same to the bit as
+//! [`Slam::track`] frame by frame.
+
+use super::pipeline::{Pipeline, PipelineOutput, PipelineStats};
+use super::run::{RunError, resolve_run_backend, run_dataset};
+use super::summary::RunSummary;
+use crate::config::{SlamConfig, SlamMode};
+use crate::io::{Dataset, Frame};
+use crate::slam::{Slam, SlamError, StageSecs};
+
+/// Options of a dense run ([`run_dense`]).
+#[derive(Clone, Debug)]
+pub struct RunOptions {
+    /// Sensor mode.
+    pub mode: SlamMode,
+    /// System configuration (a preset, possibly overlaid from TOML).
+    pub config: SlamConfig,
+    /// Output folder (created).
+    pub out: std::path::PathBuf,
+    /// The compute backend asked for: `auto`, `gpu` (alias `wgpu`) or `cpu`
+    /// ([`crate::gpu::BackendRequest`]). `auto` takes a hardware GPU when one works, and the
+    /// CPU otherwise (also when the only adapter is a software one such as lavapipe, which is
+    /// slower than the CPU backend; see [`resolve_run_backend`]); `gpu` takes any working
+    /// adapter, software ones included, and is an error without one. `summary.json` reports
+    /// what was used.
+    pub backend: String,
+    /// The GPU adapter to pick: the first whose name contains this text (`None`: env
+    /// `DENSA_ADAPTER`, else wgpu's default).
+    pub adapter: Option<String>,
+    /// The depth prior's models (`--depth-model`, `--metric-model`); required by prior mode,
+    /// configured by `config.prior`.
+    pub prior: Option<crate::prior::PriorSpec>,
+}
+
+/// The dense system's statistics in `summary.json`.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct DenseStats {
+    /// Proximity (non-neighbour) edges of the global backend pass.
+    pub backend_proximity_edges: usize,
+    /// Global backend passes: the periodic ones (`backend.every`) and the final one.
+    pub backend_passes: usize,
+    /// Keyframes the frontend's redundant-keyframe test removed (`frontend.keyframe_thresh_px`).
+    pub removed_keyframes: usize,
+    /// The keyframes the frontend's warm-up pass ran over (`frontend.init_iters` > 0), `None`
+    /// when it did not run.
+    pub warm_up_keyframes: Option<usize>,
+    /// Seconds per stage.
+    pub stages: StageSecs,
+    /// Bytes the keyframe store held at the end ([`Slam::memory_bytes`]).
+    pub keyframe_memory_bytes: usize,
+    /// Prior mode: the scale recovery method, the model names and the per-keyframe fits.
+    pub prior: Option<crate::prior::PriorSummary>,
+    /// The rolling-shutter readout the frames were rectified for, seconds over the delivered
+    /// rows (`input.readout_s` scaled by the crop); `null` for global-shutter input.
+    pub rolling_shutter_readout_s: Option<f64>,
+    /// Fraction of the frontend and backend rounds' operator outputs (valid edge pixels)
+    /// reused from an earlier round instead of evaluated (`system.reuse_tol_cells`); `null`
+    /// when none was reused or evaluated.
+    pub reused_output_fraction: Option<f64>,
+    /// The same for the rounds of tracking a frame (and of the refill's re-tracking).
+    pub tracking_reused_output_fraction: Option<f64>,
+}
+
+/// The summary of a dense run.
+pub type DenseRunSummary = RunSummary<DenseStats>;
+
+impl PipelineStats for DenseStats {
+    fn stage_secs(&self) -> Vec<(&'static str, f64)> {
+        vec![
+            ("features", self.stages.features),
+            ("tracking", self.stages.tracking),
+            ("frontend", self.stages.frontend),
+            ("backend", self.stages.backend),
+            ("refill", self.stages.refill),
+        ]
+    }
+
+    fn table_lines(&self) -> String {
+        let mut s = String::new();
+        if let Some(f) = self.reused_output_fraction {
+            s += &format!(
+                "operator outputs reused: {:.1} % in BA rounds, {:.1} % in tracking\n",
+                1e2 * f,
+                1e2 * self.tracking_reused_output_fraction.unwrap_or(0.0)
+            );
+        }
+        if let Some(r) = self.rolling_shutter_readout_s {
+            s += &format!(
+                "rolling shutter: rectified ({:.1} ms readout over the rows used)\n",
+                1e3 * r
+            );
+        }
+        if let Some(p) = &self.prior {
+            let fitted = p
+                .fits
+                .iter()
+                .filter(|f| f.status == crate::prior::FitStatus::Fitted)
+                .count();
+            s += &format!(
+                "prior: {} ({}{}) | {} calls, {} fitted\n",
+                p.method,
+                p.depth_model,
+                p.metric_model
+                    .as_ref()
+                    .map(|m| format!(" + {m}"))
+                    .unwrap_or_default(),
+                p.fits.len(),
+                fitted
+            );
+        }
+        s
+    }
+}
+
+/// The dense system behind the [`Pipeline`] trait.
+pub struct DensePipeline {
+    slam: Slam,
+    mode: SlamMode,
+}
+
+impl DensePipeline {
+    /// The system for `dataset` (its intrinsics, image size and stereo rig) with `options`'
+    /// mode, configuration, depth prior and compute backend.
+    pub fn new(dataset: &dyn Dataset, options: &RunOptions) -> Result<Self, RunError> {
+        let rig = dataset.stereo().map(|s| s.right_from_left);
+        let mut slam = match (options.mode, &options.prior) {
+            (SlamMode::Prior, Some(spec)) => Slam::with_prior(
+                options.config.clone(),
+                dataset.intrinsics(),
+                dataset.image_size(),
+                crate::prior::DepthPrior::from_spec(spec, options.config.prior)?,
+            )?,
+            (SlamMode::Prior, None) => {
+                return Err(SlamError::Input(
+                    "prior mode needs a depth model (--depth-model FILE or simulated[:seed])"
+                        .into(),
+                )
+                .into());
+            }
+            _ => Slam::new(
+                options.config.clone(),
+                options.mode,
+                dataset.intrinsics(),
+                dataset.image_size(),
+                rig,
+            )?,
+        };
+        slam.set_gpu(resolve_run_backend(
+            &options.backend,
+            options.adapter.as_deref(),
+        )?);
+        Ok(Self {
+            slam,
+            mode: options.mode,
+        })
+    }
+}
+
+impl Pipeline for DensePipeline {
+    type Stats = DenseStats;
+    type Error = SlamError;
+
+    fn name(&self) -> &str {
+        "dense"
+    }
+
+    fn mode(&self) -> SlamMode {
+        self.mode
+    }
+
+    fn backend(&self) -> &str {
+        self.slam.backend_name()
+    }
+
+    fn adapter(&self) -> Option<&str> {
+        self.slam.gpu().map(|ctx| ctx.info.name.as_str())
+    }
+
+    fn process(&mut self, frame: &Frame, next: Option<&Frame>) -> Result<(), SlamError> {
+        self.slam.track_ahead(frame, next)
+    }
+
+    fn stopped(&self) -> Option<&str> {
+        self.slam.stopped()
+    }
+
+    fn finish(self) -> Result<PipelineOutput<DenseStats>, SlamError> {
+        let result = self.slam.finish()?;
+        Ok(PipelineOutput {
+            stats: DenseStats {
+                backend_proximity_edges: result.backend_proximity_edges,
+                backend_passes: result.backend_passes,
+                removed_keyframes: result.removed_keyframes,
+                warm_up_keyframes: result.warm_up_keyframes,
+                stages: result.stages,
+                keyframe_memory_bytes: result.memory_bytes,
+                prior: result.prior,
+                rolling_shutter_readout_s: result.rolling_shutter_readout_s,
+                reused_output_fraction: result.target_reuse.fraction(),
+                tracking_reused_output_fraction: result.track_reuse.fraction(),
+            },
+            trajectory: result.trajectory,
+            keyframes: result.keyframes,
+            points: result.points,
+            frames: result.frames,
+            lost_frames: result.lost_frames,
+        })
+    }
+}
+
+/// Runs the dense system over every frame of `dataset` with `options` ([`run_dataset`]),
+/// calling `progress(i)` after each, and writes the outputs into `options.out`.
+pub fn run_dense(
+    dataset: &dyn Dataset,
+    options: &RunOptions,
+    progress: impl FnMut(usize) + Send,
+) -> Result<(DenseRunSummary, PipelineOutput<DenseStats>), RunError> {
+    run_dataset(
+        dataset,
+        &options.out,
+        || DensePipeline::new(dataset, options),
+        progress,
+    )
+}

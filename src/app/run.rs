@@ -1,0 +1,243 @@
+//! Running a whole dataset through a [`Pipeline`] and writing its outputs (`densa run`,
+//! `densa demo`).
+//!
+//! `OUT/trajectory.tum` (every processed frame, `world_from_cam`), `OUT/keyframes.tum`,
+//! `OUT/points.ply` and `OUT/summary.json`, each written atomically. When a frame fails
+//! midway, or the pipeline gives up ([`Pipeline::stopped`]), the pipeline still finishes on
+//! the frames so far, every output is written, and the summary is marked `"partial": true`
+//! with the reason.
+//!
+//! The frames are read and decoded ahead on a loader thread ([`crate::io::for_each_prefetched`]);
+//! a frame is processed once the next one has arrived, which the pipeline sees with it, and
+//! the last one with none.
+
+use super::pipeline::{Pipeline, PipelineOutput, PipelineStats};
+use super::summary::{AccuracySummary, RunSummary, peak_rss_bytes};
+use crate::config::SlamMode;
+use crate::eval::{Alignment, EvalOptions, evaluate};
+use crate::io::{Dataset, Frame};
+use crate::slam::SlamError;
+use std::path::Path;
+use std::time::Instant;
+
+/// Errors of a run: bad setup, a pipeline that could not finish, or an output that could not
+/// be written.
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    /// The dense system could not start.
+    #[error(transparent)]
+    Slam(#[from] SlamError),
+    /// The depth prior could not be set up.
+    #[error(transparent)]
+    Prior(#[from] crate::prior::PriorError),
+    /// The pipeline failed to finish ([`Pipeline::finish`]).
+    #[error(transparent)]
+    Pipeline(Box<dyn std::error::Error + Send + Sync>),
+    /// An output could not be written.
+    #[error("writing {path}: {message}")]
+    Write {
+        /// The file.
+        path: std::path::PathBuf,
+        /// What failed.
+        message: String,
+    },
+}
+
+fn write_err(path: &Path, e: impl std::fmt::Display) -> RunError {
+    RunError::Write {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    }
+}
+
+/// The GPU context a run uses, from a `--backend` request (`auto`, `gpu` (alias `wgpu`) or
+/// `cpu`, [`crate::gpu::BackendRequest`]) and an adapter name filter: `None` for the CPU
+/// backend. `auto` declines software adapters ([`wgpu::DeviceType::Cpu`], e.g. lavapipe):
+/// they run the same kernels several times slower than the CPU backend. The reason for a CPU
+/// fallback is logged.
+pub fn resolve_run_backend(
+    backend: &str,
+    adapter: Option<&str>,
+) -> Result<Option<std::sync::Arc<crate::gpu::GpuContext>>, SlamError> {
+    use crate::gpu::{BackendRequest, GpuContext, GpuOptions};
+    let request: BackendRequest = backend.parse().map_err(|e| {
+        SlamError::Input(format!(
+            "backend: {e} (RunOptions::backend / --backend: expected auto, gpu or cpu)"
+        ))
+    })?;
+    let options = GpuOptions {
+        adapter: adapter.map(str::to_string),
+        ..GpuOptions::default()
+    };
+    let ctx = match request {
+        BackendRequest::Cpu => return Ok(None),
+        BackendRequest::Gpu => GpuContext::new(&options)?,
+        BackendRequest::Auto => match GpuContext::new(&options) {
+            Ok(ctx) if ctx.info.device_type == wgpu::DeviceType::Cpu => {
+                tracing::info!(
+                    adapter = %ctx.info.name,
+                    "backend auto: the adapter found is a software one, slower than the CPU backend; using the CPU (--backend gpu uses it)"
+                );
+                return Ok(None);
+            }
+            Ok(ctx) => ctx,
+            Err(e) => {
+                tracing::info!(reason = %e, "backend auto: no usable GPU; using the CPU backend");
+                return Ok(None);
+            }
+        },
+    };
+    tracing::info!(adapter = %ctx.info.name, "SLAM on the GPU backend");
+    Ok(Some(std::sync::Arc::new(ctx)))
+}
+
+/// Runs the pipeline that `setup` builds over every frame of `dataset`, calling
+/// `progress(i)` after each, and writes the outputs into `out`. The wall time counts from
+/// `setup` on. A frame that fails, or a pipeline that stops, ends the run early with partial
+/// outputs.
+pub fn run_dataset<P: Pipeline>(
+    dataset: &dyn Dataset,
+    out: &Path,
+    setup: impl FnOnce() -> Result<P, RunError>,
+    mut progress: impl FnMut(usize) + Send,
+) -> Result<(RunSummary<P::Stats>, PipelineOutput<P::Stats>), RunError> {
+    let started = Instant::now();
+    let mut pipeline = setup()?;
+    let name = pipeline.name().to_string();
+    let mode = pipeline.mode();
+    let backend = pipeline.backend().to_string();
+    let adapter = pipeline.adapter().map(str::to_string);
+    let mut stop_reason = None;
+    // The whole run on a rayon worker: the parallel loops it starts then go to the other
+    // workers directly, instead of each waking the pool from outside and sleeping until it
+    // is done (tens of thousands of such hand-offs per run).
+    let (input_s, output) = rayon::scope(|_| {
+        let mut step = |pipeline: &mut P,
+                        (i, frame): (usize, Frame),
+                        next: Option<&Frame>,
+                        stop_reason: &mut Option<String>| {
+            if let Err(e) = pipeline.process(&frame, next) {
+                *stop_reason = Some(format!("frame {i}: {e}"));
+                return false;
+            }
+            if let Some(reason) = pipeline.stopped() {
+                *stop_reason = Some(reason.to_string());
+                return false;
+            }
+            progress(i);
+            true
+        };
+        let mut held: Option<(usize, Frame)> = None;
+        let input_s = crate::io::for_each_prefetched(dataset, |i, frame| match frame {
+            Ok(frame) => match held.replace((i, frame)) {
+                Some(prev) => step(
+                    &mut pipeline,
+                    prev,
+                    held.as_ref().map(|(_, f)| f),
+                    &mut stop_reason,
+                ),
+                None => true,
+            },
+            Err(e) => {
+                // The frames before the failed one are still processed.
+                if let Some(prev) = held.take() {
+                    step(&mut pipeline, prev, None, &mut stop_reason);
+                }
+                stop_reason.get_or_insert_with(|| format!("frame {i}: {e}"));
+                false
+            }
+        });
+        if let Some(prev) = held.take().filter(|_| stop_reason.is_none()) {
+            step(&mut pipeline, prev, None, &mut stop_reason);
+        }
+        (input_s, pipeline.finish())
+    });
+    let output = output.map_err(|e| RunError::Pipeline(Box::new(e)))?;
+    let wall_s = started.elapsed().as_secs_f64();
+    let accuracy = evaluate_run(dataset, mode, &output);
+    let summary = RunSummary {
+        dataset: dataset.name().to_string(),
+        pipeline: name,
+        mode,
+        frames: output.frames,
+        keyframes: output.keyframes.len(),
+        tracked_frames: output.frames.saturating_sub(output.lost_frames.len()),
+        lost_frames: output.lost_frames.clone(),
+        partial: stop_reason.is_some(),
+        stop_reason,
+        wall_s,
+        fps: output.frames as f64 / wall_s.max(1e-9),
+        input_s,
+        peak_rss_bytes: peak_rss_bytes(),
+        backend,
+        adapter,
+        points: output.points.points.len(),
+        ate_rmse_m: accuracy.as_ref().map(|a| a.ate_rmse_m),
+        accuracy,
+        stats: output.stats.clone(),
+    };
+    write_outputs(out, &summary, &output)?;
+    Ok((summary, output))
+}
+
+/// The trajectory's accuracy against the dataset's ground truth, when it has one (`None`,
+/// logged, when the two cannot be compared).
+fn evaluate_run<S>(
+    dataset: &dyn Dataset,
+    mode: SlamMode,
+    output: &PipelineOutput<S>,
+) -> Option<AccuracySummary> {
+    let alignment = if mode == SlamMode::Mono {
+        Alignment::Sim3
+    } else {
+        Alignment::Se3
+    };
+    let gt = dataset.ground_truth()?;
+    let opts = EvalOptions {
+        alignment,
+        ..EvalOptions::default()
+    };
+    match evaluate(gt, &output.trajectory, &opts) {
+        Ok(r) => Some(AccuracySummary {
+            alignment,
+            matched: r.matched_pairs,
+            ate_rmse_m: r.ate.rmse,
+            rotation_rmse_deg: r.rotation_rmse_deg,
+            rotation_rmse_deg_orientation_aligned: r.rotation_rmse_deg_orientation_aligned,
+            rpe_trans_rmse_m: r.rpe_trans.rmse,
+            scale: r.ref_from_est[7],
+        }),
+        Err(e) => {
+            tracing::warn!(error = %e, "could not evaluate against the ground truth");
+            None
+        }
+    }
+}
+
+/// Writes the four outputs atomically.
+pub fn write_outputs<S: PipelineStats>(
+    out: &Path,
+    summary: &RunSummary<S>,
+    output: &PipelineOutput<S>,
+) -> Result<(), RunError> {
+    std::fs::create_dir_all(out).map_err(|e| write_err(out, e))?;
+    let p = out.join("trajectory.tum");
+    output
+        .trajectory
+        .write_tum(&p)
+        .map_err(|e| write_err(&p, e))?;
+    let p = out.join("keyframes.tum");
+    output
+        .keyframes
+        .write_tum(&p)
+        .map_err(|e| write_err(&p, e))?;
+    let p = out.join("points.ply");
+    crate::io::ply::write_ply(&p, &output.points).map_err(|e| write_err(&p, e))?;
+    let p = out.join("summary.json");
+    crate::fsutil::write_atomic(&p, |w| {
+        serde_json::to_writer_pretty(&mut *w, summary).map_err(std::io::Error::other)?;
+        writeln!(w)
+    })
+    .map_err(|e| write_err(&p, e))?;
+    Ok(())
+}
