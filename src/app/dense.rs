@@ -6,7 +6,7 @@
 //! [`Slam::track`] frame by frame.
 
 use super::pipeline::{Pipeline, PipelineOutput, PipelineStats};
-use super::run::{RunError, resolve_run_backend, run_dataset};
+use super::run::{RunError, RunResult, resolve_run_backend, run_dataset};
 use super::summary::RunSummary;
 use crate::config::{SlamConfig, SlamMode};
 use crate::io::{Dataset, Frame};
@@ -218,7 +218,7 @@ pub fn run_dense(
     dataset: &dyn Dataset,
     options: &RunOptions,
     progress: impl FnMut(usize) + Send,
-) -> Result<(DenseRunSummary, PipelineOutput<DenseStats>), RunError> {
+) -> RunResult<DenseStats> {
     run_dataset(
         dataset,
         &options.out,

@@ -16,5 +16,5 @@ pub mod summary;
 
 pub use dense::{DensePipeline, DenseRunSummary, DenseStats, RunOptions, run_dense};
 pub use pipeline::{Pipeline, PipelineOutput, PipelineStats};
-pub use run::{RunError, resolve_run_backend, run_dataset, write_outputs};
+pub use run::{RunError, RunResult, resolve_run_backend, run_dataset, write_outputs};
 pub use summary::{AccuracySummary, RunSummary, peak_rss_bytes};

@@ -43,6 +43,9 @@ pub enum RunError {
     },
 }
 
+/// What [`run_dataset`] returns: the summary and the pipeline's products.
+pub type RunResult<S> = Result<(RunSummary<S>, PipelineOutput<S>), RunError>;
+
 fn write_err(path: &Path, e: impl std::fmt::Display) -> RunError {
     RunError::Write {
         path: path.to_path_buf(),
@@ -100,7 +103,7 @@ pub fn run_dataset<P: Pipeline>(
     out: &Path,
     setup: impl FnOnce() -> Result<P, RunError>,
     mut progress: impl FnMut(usize) + Send,
-) -> Result<(RunSummary<P::Stats>, PipelineOutput<P::Stats>), RunError> {
+) -> RunResult<P::Stats> {
     let started = Instant::now();
     let mut pipeline = setup()?;
     let name = pipeline.name().to_string();
