@@ -42,9 +42,10 @@
 //!
 //! ## Backends
 //! On the CPU backend every BA is [`crate::ba::solve`] (f64) and every correlation lookup
-//! [`crate::corr::CpuCorr`]'s; with a GPU context ([`Slam::set_gpu`]) the same problems go to
-//! [`crate::ba::gpu`] (f32 kernels, pose system in f64 on the host) and to
-//! [`crate::corr::GpuCorr`]'s on-the-fly lookup. Features, the update operator and the graph
+//! [`crate::corr::CpuCorr`]'s; with a GPU context ([`Slam::set_gpu`], chosen from `--backend`
+//! by the application layer) the same problems go to [`crate::ba::gpu`] (f32 kernels, pose
+//! system in f64 on the host) and to [`crate::corr::GpuCorr`]'s on-the-fly lookup. Features,
+//! the update operator and the graph
 //! logic stay on the CPU. Both backends are deterministic; they agree to f32 rounding
 //! (`tests/slam_gpu.rs`).
 //!
@@ -56,8 +57,6 @@
 //! previous keyframe's BA-refined inverse depths carried into the new keyframe
 //! ([`crate::prior::BaDepths`]), so between metric references the prior follows the map's
 //! scale.
-
-pub mod output;
 
 mod backend;
 mod depth_init;
