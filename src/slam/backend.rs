@@ -61,7 +61,7 @@ impl Backend {
                 "global pass"
             );
             self.proximity_edges = proximity.len();
-            rounds.window_ba_with(
+            rounds.window_ba(
                 setup,
                 video,
                 first_active,

@@ -113,6 +113,7 @@ impl Frontend {
             start,
             n,
             setup.config.frontend.radius,
+            &[],
             1,
             setup.frontend_iters(),
         )
@@ -299,6 +300,7 @@ impl Frontend {
             first_active,
             n,
             f.init_radius,
+            &[],
             1,
             f.init_iters,
         )?;
@@ -318,7 +320,7 @@ impl Frontend {
             proximity_edges = proximity.len(),
             "warm-up pass"
         );
-        rounds.window_ba_with(
+        rounds.window_ba(
             setup,
             video,
             first_active,

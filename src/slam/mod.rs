@@ -520,27 +520,8 @@ impl Slam {
     }
 
     /// The first frame: the first keyframe, at the origin.
-    fn first_keyframe(&mut self, frame: &Frame, mut data: FrameData) -> Result<(), SlamError> {
-        if self.setup.mode == SlamMode::Prior {
-            data.sensor_disp = Some(self.prior_disp(frame, None)?);
-        }
-        let (mut disp, mut known) = depth_init::initial_disp(&self.setup, &self.video, &data, None);
-        depth_init::stereo_start(&self.setup, &data, &mut disp, &mut known, true);
-        let color = self.keyframe_color(frame);
-        self.video.push(Keyframe {
-            data,
-            cam_from_world: Se3::IDENTITY,
-            disp,
-            known,
-            frozen: false,
-            color,
-        });
-        self.filler.push(FrameRecord {
-            tstamp_secs: frame.tstamp_secs,
-            reference: 0,
-            cam_from_ref: Se3::IDENTITY,
-            lost: false,
-        });
+    fn first_keyframe(&mut self, frame: &Frame, data: FrameData) -> Result<(), SlamError> {
+        self.push_keyframe(frame, data, Se3::IDENTITY, None, false)?;
         self.tracker.last_cam_from_world = Some(Se3::IDENTITY);
         self.shutter.record(
             frame.tstamp_secs,
@@ -552,9 +533,50 @@ impl Slam {
             let t = Instant::now();
             let rounds = self.setup.frontend_iters();
             self.rounds
-                .window_ba(&self.setup, &mut self.video, 0, 1, 0, 1, rounds)?;
+                .window_ba(&self.setup, &mut self.video, 0, 1, 0, &[], 1, rounds)?;
             self.stages.frontend += secs_since(t);
         }
+        Ok(())
+    }
+
+    /// Makes `frame` (at `pose`, tracked against keyframe `previous` unless it is the first)
+    /// a keyframe: its depths ([`depth_init`]: the prior's in prior mode, with the previous
+    /// keyframe's BA depths carried over for the robust fit), colour, place in the buffer and
+    /// its own frame record.
+    fn push_keyframe(
+        &mut self,
+        frame: &Frame,
+        mut data: FrameData,
+        pose: Se3,
+        previous: Option<usize>,
+        lost: bool,
+    ) -> Result<(), SlamError> {
+        if self.setup.mode == SlamMode::Prior {
+            let carried =
+                previous.map(|r| depth_init::carried_disp(&self.setup, &self.video, r, pose));
+            let ba = carried.as_ref().map(|(d, k)| (&d[..], &k[..]));
+            data.sensor_disp = Some(self.prior_disp(frame, ba)?);
+        }
+        let previous = previous.map(|r| (r, pose));
+        let (mut disp, mut known) =
+            depth_init::initial_disp(&self.setup, &self.video, &data, previous);
+        let first = previous.is_none();
+        depth_init::stereo_start(&self.setup, &data, &mut disp, &mut known, first);
+        let color = self.keyframe_color(frame);
+        let k = self.video.push(Keyframe {
+            data,
+            cam_from_world: pose,
+            disp,
+            known,
+            frozen: false,
+            color,
+        });
+        self.filler.push(FrameRecord {
+            tstamp_secs: frame.tstamp_secs,
+            reference: k,
+            cam_from_ref: Se3::IDENTITY,
+            lost,
+        });
         Ok(())
     }
 
@@ -614,30 +636,7 @@ impl Slam {
             }
             return Ok(());
         }
-        if self.setup.mode == SlamMode::Prior {
-            // The previous keyframe's BA depths carried over feed the robust fit.
-            let (carried, carried_known) =
-                depth_init::carried_disp(&self.setup, &self.video, r, pose);
-            data.sensor_disp = Some(self.prior_disp(frame, Some((&carried, &carried_known)))?);
-        }
-        let (mut disp, mut known) =
-            depth_init::initial_disp(&self.setup, &self.video, &data, Some((r, pose)));
-        depth_init::stereo_start(&self.setup, &data, &mut disp, &mut known, false);
-        let color = self.keyframe_color(frame);
-        let k = self.video.push(Keyframe {
-            data,
-            cam_from_world: pose,
-            disp,
-            known,
-            frozen: false,
-            color,
-        });
-        self.filler.push(FrameRecord {
-            tstamp_secs: frame.tstamp_secs,
-            reference: k,
-            cam_from_ref: Se3::IDENTITY,
-            lost,
-        });
+        self.push_keyframe(frame, data, pose, Some(r), lost)?;
         let t = Instant::now();
         let (setup, rounds, video) = (&self.setup, &mut self.rounds, &mut self.video);
         self.frontend.run(setup, rounds, video)?;

@@ -584,26 +584,12 @@ impl Rounds {
         Ok(last)
     }
 
-    /// Update rounds over keyframes `start..end` with edges up to `radius` apart; the first
+    /// Update rounds over keyframes `start..end` with edges up to `radius` apart (both
+    /// directions, and each keyframe's stereo edge), plus the edges `extra` (keyframe index
+    /// pairs inside `start..end`; pairs already within `radius` are not doubled); the first
     /// `fixed` keyframes of the range are held fixed.
     #[allow(clippy::too_many_arguments)]
     pub fn window_ba(
-        &mut self,
-        setup: &Setup,
-        video: &mut KeyframeBuffer,
-        start: usize,
-        end: usize,
-        radius: usize,
-        fixed: usize,
-        rounds: usize,
-    ) -> Result<(), SlamError> {
-        self.window_ba_with(setup, video, start, end, radius, &[], fixed, rounds)
-    }
-
-    /// [`Self::window_ba`] plus the edges `extra` (keyframe index pairs inside
-    /// `start..end`; pairs already within `radius` are not doubled).
-    #[allow(clippy::too_many_arguments)]
-    pub fn window_ba_with(
         &mut self,
         setup: &Setup,
         video: &mut KeyframeBuffer,
