@@ -1,7 +1,7 @@
 //! The SLAM system end to end on synthetic sequences (every modality) and, under
 //! `DENSA_DATA`, on a short TUM RGB-D window. Thresholds are the accuracy this weight-free
-//! system reaches today at these small sizes (see the README table), with margin; they catch
-//! regressions, not the final targets.
+//! system reaches at these small sizes (see the README table), with margin: they catch
+//! regressions.
 
 mod common;
 
@@ -385,8 +385,8 @@ fn tum_mono_short_window() {
     );
 }
 
-/// The EuRoC drone sits still: the estimate must not drift (the 2 cm), and its
-/// orientation must stay put too. Measured on 20 frames: 0.6 mm ATE.
+/// The EuRoC drone sits still: the estimate must not drift (2 cm), and its orientation must
+/// stay put too.
 #[test]
 fn euroc_static_stereo_does_not_drift() {
     let mut config = SlamConfig::euroc();
@@ -419,9 +419,9 @@ fn euroc_static_stereo_does_not_drift() {
 }
 
 /// KITTI's camera starts at 1 m per frame, and the first tracked frame has no motion to
-/// predict from: with only the usual 4 tracking rounds it stopped 0.5 m to the side, the
-/// second keyframe 1.8 m off (RPE 0.95 m over these 3 frames); the first frame's rounds now go
-/// on until the pose settles ([`densa::slam::SystemTuning::cold_track_iters`]): 0.06 m.
+/// predict from: its rounds go on until the pose settles
+/// ([`densa::config::SystemTuning::cold_track_iters`]); with only the usual 4 rounds this
+/// test fails (docs/experiments.md).
 #[test]
 fn kitti_first_frames_from_rest() {
     let mut config = SlamConfig::kitti();
@@ -599,10 +599,10 @@ fn a_failure_midway_leaves_a_partial_trajectory() {
 
 /// A rolling-shutter sim sequence (every row rendered from its own pose, translation
 /// included): rectifying the frames ([`densa::slam::rolling_shutter`], rotation only) must
-/// beat treating them as global-shutter frames on the hand-held path (measured: 19.0 → 13.8
-/// mm, 0.279° → 0.234°; the rest is mostly the translation during the readout). On the orbit
-/// path, where translation and rotation cancel for the fixated object, the rotation-only
-/// model loses instead (4.0 → 18.7 mm), which is why only the TUM preset turns it on.
+/// beat treating them as global-shutter frames on the hand-held path (the rest of the error is
+/// mostly the translation during the readout). On the orbit path, where translation and
+/// rotation cancel for the fixated object, the rotation-only model loses instead, which is why
+/// only the TUM preset turns it on (figures: docs/experiments.md).
 #[test]
 fn rolling_shutter_rectification_beats_ignoring_it() {
     let run = |rectify: bool| {

@@ -18,7 +18,7 @@ use std::time::Instant;
 
 /// Environment variable naming the real-size weights folder.
 pub const REAL_WEIGHTS_ENV: &str = "DENSA_DROID_WEIGHTS";
-/// The image size of the real-architecture figure (height, width).
+/// The image size of the real-architecture figure, DROID-SLAM's `demo.py` input (height, width).
 pub const REAL_SIZE_PX: (usize, usize) = (384, 512);
 /// Default timed runs per figure.
 pub const DEFAULT_REPEATS: usize = 5;
