@@ -50,7 +50,7 @@ fn gn_iteration(c: &mut Criterion) {
     }
     println!("cpu threads: {}", rayon::current_num_threads());
     let mut group = c.benchmark_group("ba_gn_iteration");
-    // Software adapters (lavapipe) take ~0.1–1 s per solve: GPU cases use fewer samples.
+    // Software adapters (lavapipe) are slow per solve: GPU cases use fewer samples.
     for (width, height) in [(40u32, 30u32), (64, 48)] {
         for frames in [8usize, 16, 32] {
             let problem = window(frames, width, height);

@@ -1,9 +1,9 @@
-// ba_backsub.wgsl: depth back-substitution and retraction of dense bundle adjustment
-// (DROID-SLAM §3.3): per source pixel with C > 0,
-//   Δd = (w − Σ_e e_K,e · y_e) / C,   d ← max(d + Δd, min_disp),
-// where y_e = A_i Δξ_i + A_j Δξ_j is computed per edge on the host. The f32 twin of
-// src/ba/schur.rs (back_substitute) and src/ba/retract.rs (depths; poses are retracted on
-// the host in f64).
+// ba_backsub.wgsl: depth back-substitution of dense bundle adjustment (DROID-SLAM §3.3):
+// per source pixel with C > 0,
+//   Δd = (w − Σ_e e_K,e · y_e) / C   (0 elsewhere),
+// where y_e = A_i Δξ_i + A_j Δξ_j is computed per edge on the host. Nothing is applied here:
+// the host checks Δd, then ba_retract.wgsl applies it. The f32 twin of src/ba/schur.rs
+// (back_substitute).
 
 // BaParams and the BA_* layout constants come from the common/ba_params.wgsl prelude.
 
@@ -16,10 +16,8 @@
 @group(0) @binding(3) var<storage, read> pixel_out: array<f32>;
 // [N, H, W, 2] (C, w).
 @group(0) @binding(4) var<storage, read> cw: array<f32>;
-// [N, H, W] inverse depths, updated in place.
-@group(0) @binding(5) var<storage, read_write> disps: array<f32>;
-// [N, H, W] the applied Δd (0 where the depth is not a variable).
-@group(0) @binding(6) var<storage, read_write> delta: array<f32>;
+// [N, H, W] Δd (0 where the depth is not a variable).
+@group(0) @binding(5) var<storage, read_write> delta: array<f32>;
 
 @compute @workgroup_size(64)
 fn ba_backsub(@builtin(global_invocation_id) gid: vec3<u32>) {
@@ -42,7 +40,5 @@ fn ba_backsub(@builtin(global_invocation_id) gid: vec3<u32>) {
             acc -= pixel_out[base + k] * edge_y[e * 6u + k];
         }
     }
-    let dd = acc / c;
-    disps[idx] = max(disps[idx] + dd, params.min_disp);
-    delta[idx] = dd;
+    delta[idx] = acc / c;
 }

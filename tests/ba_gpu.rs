@@ -6,6 +6,7 @@ use densa::ba::gpu::{Reduction, WgpuBackend};
 use densa::sim::ba_problem::{self, SyntheticBa, SyntheticOptions};
 use densa::ba::{BaBackend, BaConfig, BaStatus, CpuBackend, DbaProblem, Edge};
 use densa::gpu::test_support::context_or_skip;
+use std::sync::Arc;
 
 /// One GPU step vs one CPU step: pose difference (m or rad, per tangent component).
 const STEP_POSE_TOL: f64 = 5e-5;
@@ -56,6 +57,7 @@ fn gpu_steps_match_cpu_steps() {
     let Some(ctx) = context_or_skip("gpu_steps_match_cpu_steps") else {
         return;
     };
+    let ctx = Arc::new(ctx);
     // Both workgroup reductions; the subgroup one wherever the adapter has SUBGROUP
     // (lavapipe does, with subgroups of 8).
     let mut reductions = vec![Reduction::Tree];
@@ -97,7 +99,7 @@ fn gpu_steps_match_cpu_steps() {
         .iter()
         .flat_map(|r| cases.iter().map(move |c| (*r, c.clone())))
     {
-        let gpu = WgpuBackend::with_reduction(&ctx, reduction);
+        let gpu = WgpuBackend::with_reduction(Arc::clone(&ctx), reduction);
         let label = format!("{label} ({})", reduction.as_str());
         let label = label.as_str();
         for config in [
@@ -114,7 +116,7 @@ fn gpu_steps_match_cpu_steps() {
             let s = perturbed(options.clone(), 3);
             let mut c = s.problem.clone();
             let mut g = s.problem.clone();
-            let rc = CpuBackend.solve(&mut c, &config).unwrap();
+            let rc = CpuBackend::new().solve(&mut c, &config).unwrap();
             let rg = gpu.solve(&mut g, &config).unwrap();
             let (dp, dd) = pose_and_disp_diff(&g, &c);
             let (sp, sd) = pose_and_disp_diff(&c, &s.problem);
@@ -142,7 +144,7 @@ fn gpu_converges_on_sim_scenes() {
     let Some(ctx) = context_or_skip("gpu_converges_on_sim_scenes") else {
         return;
     };
-    let gpu = WgpuBackend::new(&ctx);
+    let gpu = WgpuBackend::new(Arc::new(ctx));
     let config = BaConfig {
         iterations: 10,
         ..BaConfig::default()
@@ -183,7 +185,7 @@ fn gpu_motion_only_depth_only_and_failure() {
     let Some(ctx) = context_or_skip("gpu_motion_only_depth_only_and_failure") else {
         return;
     };
-    let gpu = WgpuBackend::new(&ctx);
+    let gpu = WgpuBackend::new(Arc::new(ctx));
     let config = BaConfig {
         iterations: 10,
         ..BaConfig::default()

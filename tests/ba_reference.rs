@@ -2,10 +2,12 @@
 //! the dense full normal equations, failure reporting and input validation.
 
 use densa::ba::dense_ref::dense_step;
-use densa::ba::linearize::{linearize, pixel_jacobians};
-use densa::ba::schur::step;
+use densa::ba::linearize::pixel_jacobians;
+use densa::ba::cpu::CpuKernels;
+use densa::ba::linearize::Linearization;
+use densa::ba::solver::{BaKernels, step};
 use densa::sim::ba_problem::{self, SyntheticOptions};
-use densa::ba::{BaConfig, BaError, BaStatus, Camera, DbaProblem, Edge, SensorDepth, solve};
+use densa::ba::{BaConfig, BaError, BaStatus, BaTimings, Camera, DbaProblem, Edge, SensorDepth, solve};
 use densa::geometry::{Intrinsics, Se3, So3};
 use glam::DVec3;
 
@@ -184,8 +186,13 @@ fn with_noisy_targets(mut p: DbaProblem) -> DbaProblem {
 }
 
 fn assert_steps_agree(p: &DbaProblem, config: &BaConfig, label: &str) {
-    let lin = linearize(p, config);
-    let s = step(p, config, &lin).unwrap();
+    // The production step of the CPU backend: the driver's step over the CPU stages.
+    let mut lin = Linearization::default();
+    let mut kernels = CpuKernels::new(&mut lin);
+    kernels.linearize(p, config).unwrap();
+    let s = step(&mut kernels, p, config, &mut BaTimings::default())
+        .unwrap()
+        .unwrap();
     let d = dense_step(p, config).unwrap();
     let mut max_diff = 0.0_f64;
     let mut max_val = 0.0_f64;

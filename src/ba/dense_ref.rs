@@ -8,7 +8,7 @@ use super::problem::{BaConfig, DbaProblem};
 use super::schur::{PoseIndex, Step, StepFailure, cholesky_solve, depth_is_variable, pose_step};
 
 /// One damped Gauss–Newton step from the dense full system (same damping as
-/// [`super::schur::step`]).
+/// [`super::solver::step`]).
 pub fn dense_step(problem: &DbaProblem, config: &BaConfig) -> Result<Step, StepFailure> {
     let index = PoseIndex::new(problem);
     let np = 6 * index.free;

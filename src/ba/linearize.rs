@@ -238,8 +238,7 @@ pub fn linearize(problem: &DbaProblem, config: &BaConfig) -> Linearization {
 }
 
 /// [`linearize`] into `lin`, reusing its buffers (the solver keeps one across iterations, and
-/// [`super::cpu::solve_with`] across solves: fresh multi-megabyte allocations cost page faults
-/// every time).
+/// [`super::cpu::CpuBackend`] across solves, which spares fresh multi-megabyte allocations).
 pub fn linearize_into(problem: &DbaProblem, config: &BaConfig, lin: &mut Linearization) {
     let hw = problem.pixels();
     let ne = problem.edges.len();

@@ -16,20 +16,34 @@
 //! (`S = B − E C⁻¹ Eᵀ`, `S Δξ = v − E C⁻¹ w`), the reduced `6n x 6n` system is solved on the host
 //! in f64 by Cholesky (faer), then `Δd = C⁻¹ (w − Eᵀ Δξ)` and both are retracted.
 //!
-//! | stage | CPU (f64) | wgpu (f32 kernels) |
+//! One driver ([`solver::solve`]) runs the iterations over the stages of a backend
+//! ([`solver::BaKernels`]); the status, convergence test, non-finite check and timings are its
+//! alone. Its step ([`solver::step`]) is the production step of both backends.
+//!
+//! | stage | CPU (f64, [`cpu::CpuKernels`]) | wgpu (f32 kernels, [`gpu::WgpuKernels`]) |
 //! |---|---|---|
-//! | residuals, Jacobians, per-edge blocks | [`linearize::linearize`] | `ba_linearize.wgsl` (+ workgroup partial sums) |
+//! | residuals, Jacobians, per-edge blocks | [`linearize::linearize_into`] | `ba_linearize.wgsl` (+ workgroup partial sums) |
 //! | block sums, damping, Schur complement | [`schur::reduce`] | `ba_accum.wgsl`, `ba_depth.wgsl`, `ba_schur.wgsl`; pose-pair sums on the host in f64 |
-//! | Cholesky of the reduced system | [`schur::cholesky_solve`] (f64, faer) | same, on the host |
-//! | back-substitution, retraction | [`schur::back_substitute`], [`retract::retract`] | `ba_backsub.wgsl` (depths); poses on the host in f64 |
+//! | Cholesky of the reduced system | [`schur::cholesky_solve`] (f64, faer), in the driver | same |
+//! | back-substitution | [`schur::back_substitute`] | `ba_backsub.wgsl` |
+//! | retraction | [`retract::retract`] | `ba_retract.wgsl` (depths); poses on the host in f64 |
+//!
+//! | module | holds |
+//! |---|---|
+//! | [`problem`] | [`DbaProblem`], [`BaConfig`], [`BaReport`], errors |
+//! | [`solver`] | the driver and the stage trait |
+//! | [`linearize`], [`schur`], [`retract`] | the CPU stages (the twins of the kernels) |
+//! | [`cpu`], [`gpu`] | the backends ([`BaBackend`]) |
+//! | [`dense_ref`] | the dense normal equations (test oracle) |
+//! | [`grad`] | implicit differentiation at a solution |
 //!
 //! Gauge and masks: [`DbaProblem::fixed_poses`] (usually the first `k`), [`DbaProblem::fix_depths`]
 //! (motion-only BA; fixing every pose gives depth-only BA), [`DbaProblem::pixel_mask`] and zero
 //! weights for invalid pixels, [`BaConfig::huber_px`] for robust weighting.
 //!
-//! Backends ([`BaBackend`]): [`cpu::CpuBackend`] (f64, rayon, deterministic) and
-//! [`gpu::WgpuBackend`] (f32 kernels, no atomics; agrees with the CPU to f32 precision,
-//! `tests/ba_gpu.rs`). Differentiation ([`grad`], implicit differentiation at a converged
+//! Backends ([`BaBackend`], chosen once and held as `Box<dyn BaBackend>`): [`cpu::CpuBackend`]
+//! (f64, rayon, deterministic) and [`gpu::WgpuBackend`] (f32 kernels, no atomics; agrees with
+//! the CPU to f32 precision, `tests/ba_gpu.rs`, `tests/ba_kernels.rs`). Differentiation ([`grad`], implicit differentiation at a converged
 //! solution) is CPU only.
 //!
 //! A failed factorisation is reported in [`BaReport::status`] and the estimate of the last
@@ -46,16 +60,22 @@ pub mod linearize;
 pub mod problem;
 pub mod retract;
 pub mod schur;
+pub mod solver;
 
 pub use cpu::{CpuBackend, solve};
 pub use problem::{
     BaConfig, BaError, BaReport, BaStatus, BaTimings, Camera, DbaProblem, Edge, SensorDepth,
 };
 
-/// A bundle adjustment backend: one body of tests runs on each.
-pub trait BaBackend {
+/// A bundle adjustment backend that owns what it needs between solves (a workspace, a device
+/// context); one body of tests runs on each, and the engine holds one as `Box<dyn BaBackend>`.
+pub trait BaBackend: Send + Sync + std::fmt::Debug {
     /// A short name (`cpu`, `wgpu`).
     fn name(&self) -> &str;
     /// Runs up to `config.iterations` iterations on `problem` in place.
     fn solve(&self, problem: &mut DbaProblem, config: &BaConfig) -> Result<BaReport, BaError>;
+    /// Host bytes the backend keeps between solves.
+    fn workspace_bytes(&self) -> usize {
+        0
+    }
 }

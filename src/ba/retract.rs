@@ -1,4 +1,5 @@
-//! Retraction of poses and inverse depths (CPU twin of `shaders/ba_retract.wgsl`):
+//! Retraction of poses and inverse depths (the depths' part is the CPU twin of
+//! `shaders/ba_retract.wgsl`):
 //! `G_k ← Exp(Δξ_k) · G_k` (left, tangent `[τ; φ]`) for free poses and
 //! `d ← max(d + Δd, min_disp)` for free inverse depths.
 

@@ -188,14 +188,18 @@ pub fn depth_is_variable(problem: &DbaProblem, k: usize) -> bool {
     !problem.fix_depths && problem.pixel_valid(k)
 }
 
-/// Per-frame pixel sums of the Schur complement: `M_ab` for edge pairs `a ≤ b` and
-/// `r_a = Σ_p e_K,a w_p / C_p`.
-struct FrameSchur {
-    pairs: Vec<(usize, usize, Mat6)>,
-    rhs: Vec<(usize, Vec6)>,
+/// Per-frame pixel sums of the Schur complement (the CPU twin of `shaders/ba_schur.wgsl`).
+#[derive(Clone, Debug, Default)]
+pub struct FrameSchur {
+    /// `(a, b, M_ab)`, `M_ab = Σ_p e_K,a e_K,bᵀ / C_p`, for edge pairs `a ≤ b` out of the frame.
+    pub pairs: Vec<(usize, usize, Mat6)>,
+    /// `(a, r_a)`, `r_a = Σ_p e_K,a w_p / C_p`, for each edge `a` out of the frame.
+    pub rhs: Vec<(usize, Vec6)>,
 }
 
-fn frame_schur(
+/// The Schur pixel sums of `frame`, whose edges are `range` ([`source_ranges`]), from the
+/// linearisation and the damped depth terms `c`, `w` ([`ReducedSystem`]).
+pub fn frame_schur(
     lin: &Linearization,
     hw: usize,
     frame: usize,
@@ -433,9 +437,8 @@ pub fn cholesky_solve(s: &[f64], rhs: &[f64]) -> Result<Vec<f64>, StepFailure> {
 /// Reduced systems of at least this many unknowns (128 free poses) go to faer's sparse
 /// Cholesky when they are sparse enough ([`SPARSE_SOLVE_MAX_FILL`]). A global pass over many
 /// keyframes with neighbourhood edges couples each pose only with its neighbours' (a band),
-/// and the dense factorisation grows with the cube of the poses (measured: 0.05 s at 178
-/// poses, 0.6 s at 512, 2.9 s at 1024). Below it the dense one is used (every frontend window
-/// and the shared-data runs' global passes, which keep their bits).
+/// while the dense factorisation grows with the cube of the poses; smaller systems use the
+/// dense one.
 pub const SPARSE_SOLVE_MIN_DIM: usize = 6 * 128;
 /// Largest share of non-zero entries in the lower triangle for the sparse solve.
 pub const SPARSE_SOLVE_MAX_FILL: f64 = 0.2;
@@ -538,23 +541,6 @@ pub fn back_substitute(
         }
     });
     out
-}
-
-/// One damped Gauss–Newton step by Schur elimination.
-pub fn step(
-    problem: &DbaProblem,
-    config: &BaConfig,
-    lin: &Linearization,
-) -> Result<Step, StepFailure> {
-    let sys = reduce(problem, config, lin);
-    let x = cholesky_solve(&sys.s, &sys.rhs)?;
-    let poses = pose_step(&sys.index, &x);
-    let disps = back_substitute(problem, lin, &sys, &poses);
-    if disps.iter().all(|v| v.is_finite()) {
-        Ok(Step { poses, disps })
-    } else {
-        Err(StepFailure::NonFinite)
-    }
 }
 
 #[cfg(test)]

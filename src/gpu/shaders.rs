@@ -116,13 +116,15 @@ pub enum ShaderId {
     BaSchur,
     /// `ba_schur.wgsl` with the subgroup reduction prelude.
     BaSchurSubgroup,
-    /// `ba_backsub.wgsl`: dense-BA depth back-substitution and retraction.
+    /// `ba_backsub.wgsl`: dense-BA depth back-substitution.
     BaBacksub,
+    /// `ba_retract.wgsl`: dense-BA inverse-depth retraction.
+    BaRetract,
 }
 
 impl ShaderId {
     /// Every shader.
-    pub const ALL: [ShaderId; 13] = [
+    pub const ALL: [ShaderId; 14] = [
         Self::GeometryCheck,
         Self::CorrVolume,
         Self::CorrVolumeTex,
@@ -136,6 +138,7 @@ impl ShaderId {
         Self::BaSchur,
         Self::BaSchurSubgroup,
         Self::BaBacksub,
+        Self::BaRetract,
     ];
 
     /// File name relative to `shaders/`.
@@ -152,6 +155,7 @@ impl ShaderId {
             Self::BaDepth => "ba_depth.wgsl",
             Self::BaSchur | Self::BaSchurSubgroup => "ba_schur.wgsl",
             Self::BaBacksub => "ba_backsub.wgsl",
+            Self::BaRetract => "ba_retract.wgsl",
         }
     }
 
@@ -171,6 +175,7 @@ impl ShaderId {
             Self::BaDepth => include_str!("../../shaders/ba_depth.wgsl"),
             Self::BaSchur | Self::BaSchurSubgroup => include_str!("../../shaders/ba_schur.wgsl"),
             Self::BaBacksub => include_str!("../../shaders/ba_backsub.wgsl"),
+            Self::BaRetract => include_str!("../../shaders/ba_retract.wgsl"),
         }
     }
 
@@ -185,7 +190,9 @@ impl ShaderId {
             Self::BaLinearizeSubgroup | Self::BaSchurSubgroup => {
                 &[Prelude::BaParams, Prelude::ReduceSubgroup]
             }
-            Self::BaAccum | Self::BaDepth | Self::BaBacksub => &[Prelude::BaParams],
+            Self::BaAccum | Self::BaDepth | Self::BaBacksub | Self::BaRetract => {
+                &[Prelude::BaParams]
+            }
         }
     }
 }

@@ -76,7 +76,7 @@
 //! On the CPU backend every BA is [`crate::ba::solve`] (f64) and every correlation lookup
 //! [`CpuCorr::lookup_alt_into`]. With a GPU context ([`Slam::set_gpu`], chosen from
 //! `--backend` by [`output::resolve_run_backend`]) the same problems go to
-//! [`crate::ba::gpu::solve_with`] (f32 kernels, pose system in f64 on the host) and to
+//! [`crate::ba::gpu::WgpuBackend`] (f32 kernels, pose system in f64 on the host) and to
 //! [`crate::corr::GpuCorr`]'s on-the-fly lookup; features, the update operator and the graph
 //! logic stay on the CPU. Both backends are deterministic; they agree to f32 rounding
 //! (`tests/slam_gpu.rs`).
@@ -458,9 +458,8 @@ pub struct Slam {
     /// The last call's correlation buffer, kept for the next one when at most
     /// [`CORR_SCRATCH_KEEP_BYTES`] ([`Slam::take_corr_buffer`]).
     corr_scratch: Vec<f32>,
-    /// The CPU BA's linearisation buffers, kept from one solve to the next
-    /// ([`ba::cpu::solve_with`]); behind a lock because solves run from `&self`.
-    ba_workspace: std::sync::Mutex<ba::linearize::Linearization>,
+    /// The bundle adjustment backend, chosen with the compute backend ([`Slam::set_gpu`]).
+    ba: Box<dyn ba::BaBackend>,
     /// The next frame, rectified and prepared while the last one was finished
     /// ([`Slam::track_ahead`]).
     ahead: Option<Ahead>,
@@ -766,7 +765,7 @@ impl Slam {
             gpu: None,
             target_cache: target_cache::TargetCache::new(reuse_tol as f32),
             corr_scratch: Vec::new(),
-            ba_workspace: Default::default(),
+            ba: Box::new(ba::CpuBackend::new()),
             ahead: None,
             target_reuse: target_cache::ReuseCount::default(),
             track_reuse: target_cache::ReuseCount::default(),
@@ -817,6 +816,10 @@ impl Slam {
     /// correlation lookup ([`crate::corr::GpuCorr`]) on `gpu` from now on; `None` returns to
     /// the CPU backend. The update operator and the features stay on the CPU.
     pub fn set_gpu(&mut self, gpu: Option<Arc<GpuContext>>) {
+        self.ba = match &gpu {
+            Some(ctx) => Box::new(ba::gpu::WgpuBackend::new(Arc::clone(ctx))),
+            None => Box::new(ba::CpuBackend::new()),
+        };
         self.gpu = gpu;
     }
 
@@ -834,23 +837,14 @@ impl Slam {
         }
     }
 
-    /// The backend's bundle adjustment: [`crate::ba::gpu::solve_with`] on the GPU (workgroup
-    /// reduction chosen by the adapter), [`crate::ba::solve`] on the CPU.
+    /// The backend's bundle adjustment: [`crate::ba::gpu::WgpuBackend`] on the GPU (workgroup
+    /// reduction chosen by the adapter), [`crate::ba::CpuBackend`] on the CPU.
     fn solve_ba(
         &self,
         problem: &mut DbaProblem,
         config: &BaConfig,
     ) -> Result<ba::BaReport, SlamError> {
-        Ok(match &self.gpu {
-            Some(ctx) => ba::gpu::solve_with(ctx, problem, config, ba::gpu::Reduction::Auto)?,
-            None => {
-                let mut lin = self
-                    .ba_workspace
-                    .lock()
-                    .unwrap_or_else(std::sync::PoisonError::into_inner);
-                ba::cpu::solve_with(problem, config, &mut lin)?
-            }
-        })
+        Ok(self.ba.solve(problem, config)?)
     }
 
     /// The GPU correlation on `ctx` (`None` without a GPU). Building one compiles its
@@ -1060,10 +1054,7 @@ impl Slam {
             // The correlation buffer's touched part: it reserves room for the largest buffer
             // kept, but pages beyond its length were never written, so they hold no memory.
             + self.corr_scratch.len() * std::mem::size_of::<f32>()
-            + self
-                .ba_workspace
-                .lock()
-                .map_or(0, |lin| lin.capacity_bytes())
+            + self.ba.workspace_bytes()
             + self
                 .keyframes
                 .iter()

@@ -32,7 +32,7 @@ const PERTURB_DEG: f64 = 3.0;
 const PERTURB_DISP: f64 = 0.2;
 /// Milliseconds per second.
 const MS_PER_SEC: f64 = 1e3;
-/// The headline case: 16 keyframes at 40x30 (target: < 5 ms per iteration on 2 cores).
+/// The headline case: 16 keyframes at 40x30 (a DROID-style local window).
 pub const HEADLINE: (usize, u32, u32) = (16, 40, 30);
 
 /// One benchmark window.
