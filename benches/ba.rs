@@ -5,9 +5,9 @@
 
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
 use densa::app::bench::ba::{BENCH_FRAME_STRIDE, EDGES_PER_KEYFRAME};
-use densa::sim::ba_problem::{self, SyntheticOptions};
 use densa::ba::{BaConfig, DbaProblem, solve};
 use densa::gpu::{GpuContext, GpuOptions};
+use densa::sim::ba_problem::{self, SyntheticOptions};
 
 /// Criterion samples per CPU case.
 const CPU_SAMPLES: usize = 50;

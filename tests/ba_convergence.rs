@@ -3,10 +3,10 @@
 //! to < 1 mm and 0.05° and the depths to < 0.5 % (mono after Sim3 alignment, RGB-D, stereo,
 //! and with 10 % low-weight outliers), plus motion-only and depth-only BA.
 
-use densa::sim::ba_problem::{self, SyntheticBa, SyntheticOptions};
 use densa::ba::{BaConfig, BaStatus, solve};
 use densa::eval::align::umeyama;
 use densa::geometry::{Se3, Sim3};
+use densa::sim::ba_problem::{self, SyntheticBa, SyntheticOptions};
 use glam::DVec3;
 
 /// Camera-centre perturbation, metres.

@@ -3,9 +3,9 @@
 //! `VK_DRIVER_FILES=/usr/share/vulkan/icd.d/lvp_icd.x86_64.json DENSA_REQUIRE_GPU=1 cargo test --test ba_gpu`.
 
 use densa::ba::gpu::{Reduction, WgpuBackend};
-use densa::sim::ba_problem::{self, SyntheticBa, SyntheticOptions};
 use densa::ba::{BaBackend, BaConfig, BaStatus, CpuBackend, DbaProblem, Edge};
 use densa::gpu::test_support::context_or_skip;
+use densa::sim::ba_problem::{self, SyntheticBa, SyntheticOptions};
 use std::sync::Arc;
 
 /// One GPU step vs one CPU step: pose difference (m or rad, per tangent component).

@@ -2,9 +2,9 @@
 //! against central differences of re-solved problems (f64, CPU).
 
 use densa::ba::grad::{LossGradient, implicit_gradient};
-use densa::sim::ba_problem::{self, SyntheticOptions};
 use densa::ba::{BaConfig, BaError, BaStatus, DbaProblem, solve};
 use densa::geometry::Se3;
+use densa::sim::ba_problem::{self, SyntheticOptions};
 
 /// Step of the finite differences on targets (px) and weights.
 const FD_EPS: f64 = 1e-4;

@@ -28,15 +28,15 @@ use densa::sim::ba_problem::{self, SyntheticOptions};
 const PIXEL_TOL: f64 = 1e-4;
 /// `ba_linearize.wgsl`: the workgroup partial sums of `H_K`, `v_K` and the cost, summed over
 /// the workgroups (sums of up to 64 pixels in f32).
-const EDGE_SUM_TOL: f64 = 1e-4;
+const EDGE_SUM_TOL: f64 = 1e-5;
 /// `ba_accum.wgsl`: sums of the partials in f32 against the f64 sum of the same f32 values.
 const ACCUM_TOL: f64 = 1e-6;
 /// `ba_depth.wgsl`: `C`, `w` summed over a frame's edges in f32.
 const DEPTH_TOL: f64 = 1e-5;
 /// `ba_schur.wgsl`: `M_ab`, `r_a` summed over a frame's pixels in f32.
-const SCHUR_TOL: f64 = 1e-4;
+const SCHUR_TOL: f64 = 1e-5;
 /// `ba_backsub.wgsl`: `Δd` (a short f32 sum, then a division).
-const BACKSUB_TOL: f64 = 1e-4;
+const BACKSUB_TOL: f64 = 5e-5;
 /// `ba_retract.wgsl`: `max(d + Δd, min_disp)` in f32.
 const RETRACT_TOL: f64 = 1e-6;
 
@@ -122,7 +122,10 @@ fn assert_close(label: &str, what: &str, gpu: &[f64], cpu: &[f64], tol: f64) {
         .zip(cpu)
         .map(|(g, c)| (g - c).abs())
         .enumerate()
-        .fold((0.0_f64, 0), |(m, i), (k, d)| if d > m { (d, k) } else { (m, i) });
+        .fold(
+            (0.0_f64, 0),
+            |(m, i), (k, d)| if d > m { (d, k) } else { (m, i) },
+        );
     println!("{label}: {what} max rel diff {:.2e}", worst / scale);
     assert!(
         worst <= tol * scale,
@@ -235,7 +238,7 @@ fn accum_kernel_sums_the_partials() {
         let (edges, groups) = (p.edges.len(), k.params().groups as usize);
         // Given partials of both signs and varied magnitudes.
         let partials: Vec<f32> = (0..edges * groups * BLOCK_LEN)
-            .map(|i| (((i * 37) % 101) as f32 - 50.0) * (1.0 + (i % 7) as f32))
+            .map(|i| (((i * 37) % 101) as f32 - 50.0) * 0.0137 * (1.0 + (i % 7) as f32))
             .collect();
         k.buffers.partials.write(&ctx, &partials).unwrap();
         k.run_accum().unwrap();
@@ -245,17 +248,16 @@ fn accum_kernel_sums_the_partials() {
         for e in 0..edges {
             for g in 0..groups {
                 for c in 0..BLOCK_LEN {
-                    cpu[e * BLOCK_LEN + c] +=
-                        f64::from(partials[(e * groups + g) * BLOCK_LEN + c]);
+                    cpu[e * BLOCK_LEN + c] += f64::from(partials[(e * groups + g) * BLOCK_LEN + c]);
                 }
             }
         }
         assert_close(case.label, "blocks", &blocks, &cpu, ACCUM_TOL);
         // The host's unpacking gives the symmetric K-space block.
         let (h, _) = unpack_block(&k.buffers.blocks.read(&ctx).unwrap()[..BLOCK_LEN]);
-        for a in 0..6 {
-            for b in 0..6 {
-                assert_eq!(h[a][b], h[b][a]);
+        for (a, row) in h.iter().enumerate() {
+            for (b, v) in row.iter().enumerate() {
+                assert_eq!(*v, h[b][a]);
             }
         }
     }
@@ -278,7 +280,12 @@ fn depth_kernel_matches_cpu_depth_terms() {
         assert_close(case.label, "C", &c, &sys.c, DEPTH_TOL);
         assert_close(case.label, "w", &w, &sys.w, DEPTH_TOL);
         for (k, (g, cpu)) in c.iter().zip(&sys.c).enumerate() {
-            assert_eq!(*g == 0.0, *cpu == 0.0, "{}: C at {k} is a variable on one side only", case.label);
+            assert_eq!(
+                *g == 0.0,
+                *cpu == 0.0,
+                "{}: C at {k} is a variable on one side only",
+                case.label
+            );
         }
     }
 }
@@ -398,7 +405,12 @@ fn retract_kernel_matches_cpu_retraction() {
         // Depths that are not variables keep their value.
         for (k, (g, d)) in gpu.iter().zip(&p.disps).enumerate() {
             if sys.c[k] <= 0.0 {
-                assert_eq!(*g, f64::from(*d as f32), "{}: fixed depth {k} moved", case.label);
+                assert_eq!(
+                    *g,
+                    f64::from(*d as f32),
+                    "{}: fixed depth {k} moved",
+                    case.label
+                );
             }
         }
     }
@@ -416,6 +428,9 @@ fn the_cpu_stages_are_those_of_the_driver() {
         k.reduce(p, config).unwrap();
         let poses = cpu_pose_step(&sys);
         assert_eq!(k.assemble(p, config).unwrap().s, sys.s.as_slice());
-        assert_eq!(k.back_substitute(p, &poses).unwrap(), back_substitute(p, &lin, &sys, &poses));
+        assert_eq!(
+            k.back_substitute(p, &poses).unwrap(),
+            back_substitute(p, &lin, &sys, &poses)
+        );
     }
 }

@@ -1,14 +1,16 @@
 //! Dense bundle adjustment: Jacobians against central differences, the Schur path against
 //! the dense full normal equations, failure reporting and input validation.
 
-use densa::ba::dense_ref::dense_step;
-use densa::ba::linearize::pixel_jacobians;
 use densa::ba::cpu::CpuKernels;
+use densa::ba::dense_ref::dense_step;
 use densa::ba::linearize::Linearization;
+use densa::ba::linearize::pixel_jacobians;
 use densa::ba::solver::{BaKernels, step};
-use densa::sim::ba_problem::{self, SyntheticOptions};
-use densa::ba::{BaConfig, BaError, BaStatus, BaTimings, Camera, DbaProblem, Edge, SensorDepth, solve};
+use densa::ba::{
+    BaConfig, BaError, BaStatus, BaTimings, Camera, DbaProblem, Edge, SensorDepth, solve,
+};
 use densa::geometry::{Intrinsics, Se3, So3};
+use densa::sim::ba_problem::{self, SyntheticOptions};
 use glam::DVec3;
 
 /// Central-difference step (tangent units and inverse depth).

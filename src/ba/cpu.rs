@@ -119,9 +119,7 @@ impl BaBackend for CpuBackend {
     }
 
     fn workspace_bytes(&self) -> usize {
-        self.workspace
-            .lock()
-            .map_or(0, |lin| lin.capacity_bytes())
+        self.workspace.lock().map_or(0, |lin| lin.capacity_bytes())
     }
 }
 

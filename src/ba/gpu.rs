@@ -146,7 +146,6 @@ fn f32s(v: impl IntoIterator<Item = f64>) -> Vec<f32> {
     v.into_iter().map(|x| x as f32).collect()
 }
 
-
 /// Unpacks `[upper H_K (21), v_K (6), cost]` into f64 blocks.
 pub fn unpack_block(b: &[f32]) -> (Mat6, Vec6) {
     let mut h = [[0.0; 6]; 6];

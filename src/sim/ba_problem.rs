@@ -7,11 +7,11 @@
 //! camera, `i == j` included). Targets are the exact projections `proj(G_ij X(p, d_true))` at the
 //! true poses, with unit weights (zero where the depth-ratio test fails).
 
-use crate::ba::linearize::project_pixel;
 use super::SimError;
+use super::{SimConfig, SimScene};
+use crate::ba::linearize::project_pixel;
 use crate::ba::problem::{DROID_MIN_DEPTH_RATIO, DbaProblem, Edge, SensorDepth};
 use crate::geometry::{Se3, So3};
-use super::{SimConfig, SimScene};
 use glam::DVec3;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

@@ -13,8 +13,8 @@
 use crate::ba::cpu::solve;
 use crate::ba::gpu::Reduction;
 use crate::ba::problem::{BaConfig, BaError, BaTimings, DbaProblem};
-use crate::sim::ba_problem::{self, SyntheticOptions};
 use crate::gpu::{GpuContext, GpuOptions};
+use crate::sim::ba_problem::{self, SyntheticOptions};
 use serde::Serialize;
 use std::time::Instant;
 
