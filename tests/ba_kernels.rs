@@ -417,8 +417,9 @@ fn retract_kernel_matches_cpu_retraction() {
 }
 
 #[test]
-fn the_cpu_stages_are_those_of_the_driver() {
-    // The CPU kernels' stages return the CPU twins' values used above.
+fn cpu_kernels_return_the_twins_values() {
+    // The CPU backend's stages give exactly the values of the twins the kernels are compared
+    // with above.
     for case in cases() {
         let (p, config) = (&case.problem, &case.config);
         let (lin, sys) = cpu_reduced(&case);

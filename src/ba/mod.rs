@@ -43,8 +43,8 @@
 //!
 //! Backends ([`BaBackend`], chosen once and held as `Box<dyn BaBackend>`): [`cpu::CpuBackend`]
 //! (f64, rayon, deterministic) and [`gpu::WgpuBackend`] (f32 kernels, no atomics; agrees with
-//! the CPU to f32 precision, `tests/ba_gpu.rs`, `tests/ba_kernels.rs`). Differentiation ([`grad`], implicit differentiation at a converged
-//! solution) is CPU only.
+//! the CPU to f32 precision, `tests/ba_gpu.rs`, `tests/ba_kernels.rs`). Differentiation
+//! ([`grad`], implicit differentiation at a converged solution) is CPU only.
 //!
 //! A failed factorisation is reported in [`BaReport::status`] and the estimate of the last
 //! completed iteration is kept; no silent zero update is ever applied.

@@ -481,8 +481,8 @@ pub struct BaTimings {
     /// Depth back-substitution and retraction of poses and depths.
     pub backsub_ms: f64,
     /// Part of `reduce_ms` spent on the host mapping edge blocks to pose-pair blocks in f64
-    /// (`A_aᵀ H_K A_b`, `A_sᵀ M_ab A_t`; the wgpu backend only, 0 on the CPU backend where the
-    /// mapping is fused with the sums).
+    /// (`A_aᵀ H_K A_b`, `A_sᵀ M_ab A_t`, [`super::solver::BaKernels::assemble`]). The CPU
+    /// backend fuses the mapping with the sums, so there it stays near 0.
     pub host_assemble_ms: f64,
 }
 
