@@ -81,8 +81,7 @@ pub fn project_pixel(
     disp: f64,
 ) -> PixelProjection {
     let k = &problem.intrinsics;
-    let p = k.iproj(DVec2::new(x, y), disp);
-    let q = g_ij.act_homogeneous(p);
+    let q = crate::geometry::transfer(k, g_ij, DVec2::new(x, y), disp);
     projection_from_q(k, q.truncate(), q.w, g_ij.translation)
 }
 
@@ -238,8 +237,7 @@ pub fn linearize(problem: &DbaProblem, config: &BaConfig) -> Linearization {
 }
 
 /// [`linearize`] into `lin`, reusing its buffers (the solver keeps one across iterations, and
-/// [`super::cpu::solve_with`] across solves: fresh multi-megabyte allocations cost page faults
-/// every time).
+/// [`super::cpu::CpuBackend`] across solves, which spares fresh multi-megabyte allocations).
 pub fn linearize_into(problem: &DbaProblem, config: &BaConfig, lin: &mut Linearization) {
     let hw = problem.pixels();
     let ne = problem.edges.len();

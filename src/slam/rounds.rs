@@ -72,22 +72,16 @@ pub(crate) struct RetiredEdge<'a> {
     pub weight: &'a [f32],
 }
 
-/// The bundle adjustment backend.
-enum BaEngine {
-    /// [`ba::cpu::solve_with`] (f64) with its linearisation buffers kept from one solve to the
-    /// next; behind a lock because solves run from `&self`.
-    Cpu(std::sync::Mutex<ba::linearize::Linearization>),
-    /// [`ba::gpu::solve_with`] (f32 kernels, the pose system in f64 on the host).
-    Gpu(Arc<GpuContext>),
-}
-
 /// What the update rounds run on (see the module docs).
 pub(crate) struct Rounds {
     pub operator: Box<dyn UpdateOperator>,
     pub corr: Box<dyn CorrLookup>,
     /// The CPU correlation (validated once), for returning to the CPU backend.
     cpu_corr: CpuCorr,
-    ba: BaEngine,
+    /// The bundle adjustment backend: [`ba::CpuBackend`] (f64, its linearisation buffers
+    /// kept from one solve to the next) or [`ba::gpu::WgpuBackend`] (f32 kernels, the pose
+    /// system in f64 on the host).
+    ba: Box<dyn ba::BaBackend>,
     gpu: Option<Arc<GpuContext>>,
     pub corr_config: CorrConfig,
     /// Dimension of the correlated features.
@@ -114,7 +108,7 @@ impl Rounds {
             operator,
             corr: Box::new(CpuLookup::new(cpu_corr)),
             cpu_corr,
-            ba: BaEngine::Cpu(Default::default()),
+            ba: Box::new(ba::CpuBackend::new()),
             gpu: None,
             corr_config,
             feature_dim,
@@ -130,11 +124,11 @@ impl Rounds {
         match &gpu {
             Some(ctx) => {
                 self.corr = Box::new(GpuLookup::new(Arc::clone(ctx), self.corr_config));
-                self.ba = BaEngine::Gpu(Arc::clone(ctx));
+                self.ba = Box::new(ba::gpu::WgpuBackend::new(Arc::clone(ctx)));
             }
             None => {
                 self.corr = Box::new(CpuLookup::new(self.cpu_corr));
-                self.ba = BaEngine::Cpu(Default::default());
+                self.ba = Box::new(ba::CpuBackend::new());
             }
         }
         self.gpu = gpu;
@@ -160,10 +154,7 @@ impl Rounds {
     pub fn memory_bytes(&self) -> usize {
         self.target_cache.memory_bytes()
             + self.corr_scratch.len() * std::mem::size_of::<f32>()
-            + match &self.ba {
-                BaEngine::Cpu(lin) => lin.lock().map_or(0, |lin| lin.capacity_bytes()),
-                BaEngine::Gpu(_) => 0,
-            }
+            + self.ba.workspace_bytes()
     }
 
     /// The cached operator outputs (edges, bytes), for logs.
@@ -177,17 +168,7 @@ impl Rounds {
         problem: &mut DbaProblem,
         config: &BaConfig,
     ) -> Result<ba::BaReport, SlamError> {
-        Ok(match &self.ba {
-            BaEngine::Gpu(ctx) => {
-                ba::gpu::solve_with(ctx, problem, config, ba::gpu::Reduction::Auto)?
-            }
-            BaEngine::Cpu(lin) => {
-                let mut lin = lin
-                    .lock()
-                    .unwrap_or_else(std::sync::PoisonError::into_inner);
-                ba::cpu::solve_with(problem, config, &mut lin)?
-            }
-        })
+        Ok(self.ba.solve(problem, config)?)
     }
 
     /// Whether BA and tracking rounds reuse operator outputs.
