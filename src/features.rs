@@ -111,7 +111,7 @@ pub enum FeatureError {
 }
 
 /// Parameters of the weight-free descriptor (see the module docs for each symbol).
-#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize, schemars::JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct FeatureConfig {
     /// Grid stride `s`, pixels per cell: 8 (DROID-SLAM's 1/8 resolution, default) or 4.

@@ -68,6 +68,25 @@ enum Command {
     Bench(BenchArgs),
     /// Show GPU adapters, their limits and features, and whether ONNX Runtime was found.
     Info(InfoArgs),
+    /// Print the effective configuration as TOML, each setting with its documentation.
+    Config(ConfigArgs),
+}
+
+#[derive(Args, Debug)]
+struct ConfigArgs {
+    /// Starting configuration: droid, tum, euroc or kitti (default: from --format, else droid).
+    #[arg(long)]
+    preset: Option<String>,
+    /// Dataset layout whose preset to start from: tum, euroc, kitti or folder.
+    #[arg(long)]
+    format: Option<String>,
+    /// TOML file overlaid on the preset (only the keys it names change).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Sensor mode (mono, stereo, rgbd or prior): also print the settings whose default
+    /// depends on the mode with that mode's values.
+    #[arg(long)]
+    mode: Option<String>,
 }
 
 #[derive(Args, Debug)]
@@ -344,6 +363,7 @@ fn dispatch(cli: &Cli) -> Result<()> {
         Command::Eval(a) => eval(a),
         Command::Bench(a) => bench(a, cli.backend),
         Command::Info(a) => info(a, &gpu_options, cli.backend),
+        Command::Config(a) => print_config(a),
     }
 }
 
@@ -489,6 +509,32 @@ fn run(a: &RunArgs, backend: &BackendChoice, quiet: bool) -> Result<()> {
         backend,
         quiet,
     )
+}
+
+/// `densa config`: the preset (from `--preset`, else `--format`), overlaid with `--config`,
+/// resolved for `--mode`, as commented TOML.
+fn print_config(a: &ConfigArgs) -> Result<()> {
+    use densa::config::{Preset, SlamConfig};
+    let preset = match (&a.preset, &a.format) {
+        (Some(p), _) => Preset::from_name(p)?,
+        (None, Some(f)) => Preset::for_format(f.parse().with_context(|| format!("--format {f}"))?),
+        (None, None) => Preset::Droid,
+    };
+    let mut config = match &a.config {
+        Some(path) => SlamConfig::from_toml_file(path, preset)?,
+        None => preset.config(),
+    };
+    let mut origin = format!("--preset {}", preset.as_str());
+    if let Some(path) = &a.config {
+        origin.push_str(&format!(" --config {}", path.display()));
+    }
+    if let Some(m) = &a.mode {
+        let mode: SlamMode = m.parse()?;
+        config = config.resolved_for(mode);
+        origin.push_str(&format!(" --mode {}", mode.as_str()));
+    }
+    print!("# densa config {origin}\n{}", config.to_commented_toml()?);
+    Ok(())
 }
 
 fn run_and_report(

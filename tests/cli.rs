@@ -238,3 +238,59 @@ fn demo_config_overlay_is_read_and_a_bad_key_is_named() {
         "stderr: {stderr}"
     );
 }
+
+#[test]
+fn config_prints_every_preset_as_commented_toml_that_reads_back_the_same() {
+    let dir = tempfile::tempdir().unwrap();
+    for preset in ["droid", "tum", "euroc", "kitti"] {
+        for mode in [None, Some("rgbd")] {
+            let mut args = vec!["config", "--preset", preset];
+            args.extend(mode.iter().flat_map(|m| ["--mode", *m]));
+            let out = densa(&args);
+            let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+            assert!(
+                out.status.success(),
+                "{args:?}: {}",
+                String::from_utf8_lossy(&out.stderr)
+            );
+            assert!(stdout.contains("\n[frontend]\n"), "{stdout}");
+            assert!(
+                stdout.contains("\n# Update rounds when tracking a frame."),
+                "{stdout}"
+            );
+            let path = dir.path().join(format!("{preset}.toml"));
+            std::fs::write(&path, &stdout).unwrap();
+            // Read back over the same preset, the file prints the same configuration.
+            let mut again = args.clone();
+            again.extend(["--config", path.to_str().unwrap()]);
+            let back = densa(&again);
+            assert!(back.status.success(), "{again:?}");
+            let back = String::from_utf8_lossy(&back.stdout).into_owned();
+            let body = |s: &str| s.lines().skip(1).collect::<Vec<_>>().join("\n");
+            assert_eq!(body(&back), body(&stdout), "{args:?}");
+        }
+    }
+    // The mode's defaults are written out only with --mode.
+    let plain = String::from_utf8_lossy(&densa(&["config"]).stdout).into_owned();
+    assert!(plain.contains("\n# frontend_iters = "), "{plain}");
+    let rgbd = String::from_utf8_lossy(&densa(&["config", "--mode", "rgbd"]).stdout).into_owned();
+    assert!(rgbd.contains("\nfrontend_iters = 2\n"), "{rgbd}");
+    let tum = String::from_utf8_lossy(&densa(&["config", "--format", "tum"]).stdout).into_owned();
+    assert!(tum.contains("\nreadout_s = 0.03\n"), "{tum}");
+}
+
+#[test]
+fn config_refuses_a_removed_key_naming_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("old.toml");
+    std::fs::write(&path, "[frontend]\niters1 = 4\n").unwrap();
+    let out = densa(&["config", "--config", path.to_str().unwrap()]);
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("`frontend.iters1`")
+            && stderr.contains("old.toml")
+            && stderr.contains("system.frontend_iters"),
+        "stderr: {stderr}"
+    );
+}

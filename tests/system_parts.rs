@@ -450,6 +450,69 @@ fn config_unknown_key_names_key_and_file() {
 }
 
 #[test]
+fn config_commented_toml_round_trips_for_every_preset_and_mode() {
+    for p in Preset::ALL {
+        for c in [
+            p.config(),
+            p.config().resolved_for(densa::slam::SlamMode::Rgbd),
+            p.config().resolved_for(densa::slam::SlamMode::Mono),
+        ] {
+            let text = c.to_commented_toml().unwrap();
+            assert_eq!(SlamConfig::from_toml_str(&text, p).unwrap(), c, "{p:?}");
+            // The file holds every setting: over the default preset it gives the same.
+            assert_eq!(
+                SlamConfig::from_toml_str(&text, Preset::Droid).unwrap(),
+                c,
+                "{p:?} over droid"
+            );
+        }
+    }
+    // Resolving for a mode fills in the mode's defaults and nothing else.
+    let rgbd = SlamConfig::tum().resolved_for(densa::slam::SlamMode::Rgbd);
+    assert_eq!(rgbd.system.frontend_iters, Some(2));
+    assert_eq!(rgbd.system.reuse_tol_cells, Some(0.1));
+    let mono = SlamConfig::tum().resolved_for(densa::slam::SlamMode::Mono);
+    assert_eq!(mono.system.frontend_iters, Some(4));
+    assert_eq!(mono.system.reuse_tol_cells, Some(0.05));
+    let mut back = mono.clone();
+    back.system.frontend_iters = None;
+    back.system.reuse_tol_cells = None;
+    assert_eq!(back, SlamConfig::tum());
+}
+
+#[test]
+fn config_removed_keys_are_refused_with_a_message_naming_them() {
+    for (key, _) in densa::config::REMOVED_KEYS {
+        let (section, field) = key.split_once('.').unwrap();
+        let text = format!("[{section}]\n{field} = 1\n");
+        let e = SlamConfig::from_toml_str(&text, Preset::Droid).unwrap_err();
+        match &e {
+            ConfigError::RemovedKey { key: k, .. } => assert_eq!(k, key),
+            other => panic!("{key}: expected RemovedKey, got {other}"),
+        }
+        assert!(e.to_string().contains(&format!("`{key}`")), "{e}");
+    }
+    // A moved setting names its new key, which is read.
+    let e = SlamConfig::from_toml_str("[ba]\nalpha_depth = 3.0\n", Preset::Droid).unwrap_err();
+    assert!(e.to_string().contains("system.alpha_depth"), "{e}");
+    let c = SlamConfig::from_toml_str("[system]\nalpha_depth = 3.0\n", Preset::Droid).unwrap();
+    assert_eq!(c.system.alpha_depth, 3.0);
+    let e = SlamConfig::from_toml_str("[system]\nhuber_px = 0.2\n", Preset::Droid).unwrap_err();
+    assert!(e.to_string().contains("ba.huber_px"), "{e}");
+    let c = SlamConfig::from_toml_str("[ba]\nhuber_px = 0.2\n", Preset::Droid).unwrap();
+    assert_eq!(c.ba.huber_px, Some(0.2));
+    // The BA section is the solver's own config, with DROID's values and densa's Huber loss.
+    let ba = SlamConfig::default().ba;
+    assert_eq!(
+        ba,
+        densa::ba::BaConfig {
+            huber_px: Some(densa::config::DEFAULT_HUBER_PX),
+            ..densa::ba::BaConfig::default()
+        }
+    );
+}
+
+#[test]
 fn config_invalid_values_name_the_field() {
     let cases = [
         ("[graph]\nbeta = 1.5\n", "graph.beta"),
@@ -461,6 +524,9 @@ fn config_invalid_values_name_the_field() {
         ("[features]\ndim = 30\n", "features.dim"),
         ("[video]\nbuffer = 2\n", "video.buffer"),
         ("[ba]\nlm = -1.0\n", "ba.lm"),
+        ("[ba]\nhuber_px = 0.0\n", "ba.huber_px"),
+        ("[corr]\nradius = 8\n", "corr.radius"),
+        ("[system]\nalpha_depth = -1.0\n", "system.alpha_depth"),
     ];
     for (text, field) in cases {
         let e = SlamConfig::from_toml_str(text, Preset::Droid).unwrap_err();

@@ -350,27 +350,36 @@ impl DbaProblem {
     }
 }
 
-/// Configuration of a solve. Defaults follow DROID-SLAM (see each constant).
-#[derive(Clone, Debug, PartialEq, Serialize)]
+/// Configuration of a solve (the `[ba]` section of the configuration). Defaults follow
+/// DROID-SLAM (see each constant); the SLAM configuration's default sets [`Self::huber_px`]
+/// (`config::DEFAULT_HUBER_PX`).
+#[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize, schemars::JsonSchema)]
+#[serde(default, deny_unknown_fields)]
 pub struct BaConfig {
-    /// Gauss–Newton iterations at most (default [`DROID_ITERATIONS`]).
+    /// Gauss–Newton iterations at most, per update. Default [`DROID_ITERATIONS`] (2:
+    /// `factor_graph.py`, `update(itrs=2)`).
     pub iterations: usize,
-    /// Relative LM damping of the pose diagonal, `lm` (default [`DROID_LM`]).
+    /// Relative Levenberg–Marquardt damping of the pose diagonal, `B_kk ← B_kk (1 + lm) + ep`,
+    /// dimensionless. Default [`DROID_LM`] (1e-4: `factor_graph.py`, `lm=1e-4`).
     pub lm: f64,
-    /// Constant pose damping, `ep` (default [`DROID_EP`]).
+    /// Constant damping added to the pose diagonal, in the units of `B_kk`. Default
+    /// [`DROID_EP`] (0.1: `factor_graph.py`, `ep=0.1`).
     pub ep: f64,
-    /// Huber threshold on the whitened residual norm `sqrt(Σ_c w_c r_c²)`, pixels; `None`
-    /// is plain weighted least squares (default).
+    /// Huber threshold on the whitened residual norm `sqrt(Σ_c w_c r_c²)`, grid pixels;
+    /// unset is plain weighted least squares, as DROID-SLAM solves. Default unset here; the
+    /// SLAM configuration's default is `config::DEFAULT_HUBER_PX` (0.1).
     pub huber_px: Option<f64>,
-    /// Smallest inverse depth after a retraction (default [`DROID_MIN_DISP`]).
+    /// Smallest inverse depth after a retraction, 1/m. Default [`DROID_MIN_DISP`] (0.001:
+    /// DROID-SLAM's clamp after each update).
     pub min_disp: f64,
-    /// Validity threshold on `Z_target / Z_source` (default [`DROID_MIN_DEPTH_RATIO`]).
+    /// Validity threshold on `Z_target / Z_source`, dimensionless. Default
+    /// [`DROID_MIN_DEPTH_RATIO`] (0.2: DROID-SLAM's `MIN_DEPTH`).
     pub min_depth_ratio: f64,
-    /// Stop when every pose update component is below this (default
-    /// [`DEFAULT_POSE_STEP_TOLERANCE`]).
+    /// Stop when every pose update component is below this, m or rad. Default
+    /// [`DEFAULT_POSE_STEP_TOLERANCE`] (1e-10).
     pub pose_step_tolerance: f64,
-    /// ... and every inverse-depth update is below this (default
-    /// [`DEFAULT_DISP_STEP_TOLERANCE`]).
+    /// ... and every inverse-depth update is below this, 1/m. Default
+    /// [`DEFAULT_DISP_STEP_TOLERANCE`] (1e-10).
     pub disp_step_tolerance: f64,
 }
 

@@ -129,12 +129,15 @@ pub enum CorrError {
     Pyramid(String),
 }
 
-/// Pyramid depth and lookup radius.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+/// Pyramid depth and lookup radius (the `[corr]` section of the configuration).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(default, deny_unknown_fields)]
 pub struct CorrConfig {
-    /// Pyramid levels (default [`DEFAULT_LEVELS`]).
+    /// Pyramid levels, 1 to [`MAX_LEVELS`]. Default [`DEFAULT_LEVELS`] (4): DROID-SLAM's
+    /// `CorrBlock(num_levels=4)`.
     pub levels: usize,
-    /// Lookup radius r (default [`DEFAULT_RADIUS`]); the window is `(2r + 1)²`.
+    /// Lookup radius `r`, grid cells, 0 to [`MAX_RADIUS`]; the window is `(2r + 1)²` cells.
+    /// Default [`DEFAULT_RADIUS`] (3): DROID-SLAM's `CorrBlock(radius=3)`.
     pub radius: usize,
 }
 

@@ -58,7 +58,9 @@ const MIN_SIGMA: f64 = 1e-6;
 const MIN_REL_DET: f64 = 1e-12;
 
 /// Which scale recovery turns relative output into metric depth.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[derive(
+    Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize, schemars::JsonSchema,
+)]
 #[serde(rename_all = "snake_case")]
 pub enum ScaleMethod {
     /// The review paper's §3.1 (eqs. 1-4).
@@ -91,7 +93,9 @@ impl std::str::FromStr for ScaleMethod {
 }
 
 /// What eq. 1 smooths in the review method.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[derive(
+    Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize, schemars::JsonSchema,
+)]
 #[serde(rename_all = "snake_case")]
 pub enum ReviewReference {
     /// The crop's depth range `dr` (eq. 2, as written).
@@ -101,7 +105,9 @@ pub enum ReviewReference {
 }
 
 /// A rectangle as fractions of the image: `x0, y0` top-left, `width, height` sizes, in `[0, 1]`.
-#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[derive(
+    Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize, schemars::JsonSchema,
+)]
 #[serde(deny_unknown_fields)]
 pub struct CropFraction {
     /// Left edge, fraction of the width.
@@ -156,7 +162,9 @@ pub const DEFAULT_CROP: CropFraction = CropFraction {
 };
 
 /// `[prior]`: how relative depth becomes metric.
-#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[derive(
+    Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize, schemars::JsonSchema,
+)]
 #[serde(default, deny_unknown_fields)]
 pub struct PriorConfig {
     /// Scale recovery method (default robust).

@@ -725,10 +725,7 @@ impl Slam {
         }
         let s = 1.0 / stride as f64;
         let grid_k = intrinsics.scaled(s, s);
-        let corr_config = CorrConfig {
-            levels: config.corr.levels,
-            radius: config.corr.radius,
-        };
+        let corr_config = config.corr;
         let (operator, encoders) = Self::operator_for(&config, tuning, stride)?;
         Ok(Self {
             operator,
@@ -1800,14 +1797,7 @@ impl Slam {
     }
 
     fn ba_config(&self) -> BaConfig {
-        BaConfig {
-            iterations: self.config.ba.iterations,
-            lm: self.config.ba.lm,
-            ep: self.config.ba.ep,
-            min_disp: self.config.ba.min_disp,
-            huber_px: Some(self.tuning.huber_px),
-            ..BaConfig::default()
-        }
+        self.config.ba.clone()
     }
 
     /// DROID's redundant-keyframe test, after the frontend (`droid_frontend.py`): when the
@@ -2124,7 +2114,7 @@ impl Slam {
                             .unwrap_or_else(|| vec![0.0; hw])
                     })
                     .collect(),
-                alpha: self.config.ba.alpha_depth,
+                alpha: self.tuning.alpha_depth,
             })
         } else {
             None

@@ -49,7 +49,9 @@ pub const DEFAULT_CORR_WEIGHT_FLOOR: f32 = 0.5;
 pub const DEFAULT_ETA: f32 = 1e-3;
 
 /// Settings of [`ClassicalOperator`] (see the module docs for the symbols).
-#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[derive(
+    Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize, schemars::JsonSchema,
+)]
 #[serde(default, deny_unknown_fields)]
 pub struct ClassicalConfig {
     /// `c_lo` (default [`DEFAULT_PEAK_COS_LO`]).

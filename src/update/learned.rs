@@ -39,7 +39,17 @@ pub const MAX_STALE_CALLS: u64 = 64;
 const NAME: &str = "learned";
 
 /// Which update operator the system runs.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[derive(
+    Clone,
+    Copy,
+    Debug,
+    Default,
+    PartialEq,
+    Eq,
+    serde::Serialize,
+    serde::Deserialize,
+    schemars::JsonSchema,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum OperatorKind {
     /// The weight-free operator ([`super::ClassicalOperator`]) on the weight-free descriptor.
@@ -65,7 +75,9 @@ impl std::str::FromStr for OperatorKind {
 }
 
 /// The `[update]` section of the configuration.
-#[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+#[derive(
+    Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize, schemars::JsonSchema,
+)]
 #[serde(default, deny_unknown_fields)]
 pub struct UpdateSettings {
     /// Which operator (default classical).
