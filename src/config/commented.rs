@@ -115,9 +115,10 @@ fn write_section(
         {
             comment(out, &format!("One of: {}.", values.join(", ")));
         }
+        let single = child.is_some_and(|c| is_single_precision(root, c));
         match value {
-            Some(v) => out.push_str(&format!("{k} = {}\n", inline(v))),
-            None => out.push_str(&format!("# {k} = {}\n", inline(r))),
+            Some(v) => out.push_str(&format!("{k} = {}\n", inline(v, single))),
+            None => out.push_str(&format!("# {k} = {}\n", inline(r, single))),
         }
     }
     for (k, t, rt, child_path) in nested {
@@ -125,9 +126,20 @@ fn write_section(
     }
 }
 
-/// A value on one line (tables inline).
-fn inline(v: &toml::Value) -> String {
-    v.to_string()
+/// A value on one line (tables inline). Finite floats are written as their shortest
+/// round-trip decimal, of the `f32` when `single` (an `f32` field, which TOML holds widened to
+/// `f64`), so that they read back to the same value.
+fn inline(v: &toml::Value, single: bool) -> String {
+    match v {
+        toml::Value::Float(x) if x.is_finite() && single => format!("{:?}", *x as f32),
+        toml::Value::Float(x) if x.is_finite() => format!("{x:?}"),
+        _ => v.to_string(),
+    }
+}
+
+/// Whether a property is an `f32` (JSON schema format `float`).
+fn is_single_precision(root: &Json, node: &Json) -> bool {
+    resolve(root, node).get("format").and_then(Json::as_str) == Some("float")
 }
 
 /// Follows a `$ref` into the schema's `$defs`.
@@ -176,12 +188,20 @@ fn allowed_values(root: &Json, node: &Json) -> Vec<String> {
     if let Some(c) = node.get("const").and_then(Json::as_str) {
         return vec![c.to_string()];
     }
-    ["oneOf", "anyOf"]
+    // An enum of unit variants only: every alternative is a value.
+    let alternatives: Vec<&Json> = ["oneOf", "anyOf"]
         .iter()
         .filter_map(|k| node.get(*k).and_then(Json::as_array))
         .flatten()
-        .flat_map(|alt| allowed_values(root, alt))
-        .collect()
+        .collect();
+    let values: Vec<Vec<String>> = alternatives
+        .iter()
+        .map(|alt| allowed_values(root, alt))
+        .collect();
+    if values.iter().any(Vec::is_empty) {
+        return Vec::new();
+    }
+    values.concat()
 }
 
 /// Appends `doc` as `#` lines of at most [`WIDTH`] characters: paragraphs and `- ` list items
@@ -236,6 +256,12 @@ fn strip_links(s: &str) -> String {
             return out;
         };
         let inner = &after[..close];
+        if inner.contains('[') {
+            // An unclosed bracket (a half-open range such as `[0, 1)`): keep it.
+            out.push('[');
+            rest = after;
+            continue;
+        }
         let tail = &after[close + 1..];
         let target_end = tail
             .strip_prefix('(')
@@ -315,6 +341,21 @@ mod tests {
             "Default `DEFAULT_X` (4), in `[0, 1]`; see the docs."
         );
         assert_eq!(strip_links("a [`X`](crate::x) b [c"), "a `X` b [c");
+        assert_eq!(
+            strip_links("in `[0, 1)`; see [`Y`]. [`Z`]"),
+            "in `[0, 1)`; see `Y`. `Z`"
+        );
+    }
+
+    #[test]
+    fn floats_are_written_to_read_back_exactly() {
+        assert_eq!(inline(&toml::Value::Float(f64::from(0.1f32)), true), "0.1");
+        assert_eq!(inline(&toml::Value::Float(1e-10), false), "1e-10");
+        assert_eq!(inline(&toml::Value::Float(2.0), false), "2.0");
+        for x in [0.1f64, 1e-10, 2.0, 0.007843137718737125, 1.345] {
+            let back: f64 = inline(&toml::Value::Float(x), false).parse().unwrap();
+            assert_eq!(back, x);
+        }
     }
 
     #[test]

@@ -84,7 +84,7 @@ pub struct SystemTuning {
     /// Weight α of the RGB-D sensor-depth term `α (d − d_sensor)²` of every BA, per (1/m)²
     /// of inverse depth ([`crate::ba::SensorDepth::alpha`]). Default [`DENSA_RGBD_ALPHA`]
     /// (10), chosen on the synthetic rgbd scene and TUM fr1/rpy; DROID-SLAM's is 0.05
-    /// ([`crate::ba::DROID_RGBD_ALPHA`]).
+    /// ([`crate::ba::problem::DROID_RGBD_ALPHA`]).
     ///
     /// [`DENSA_RGBD_ALPHA`]: super::DENSA_RGBD_ALPHA
     pub alpha_depth: f64,
