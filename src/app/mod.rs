@@ -6,7 +6,7 @@
 //! out) and writes `trajectory.tum`, `keyframes.tum`, `points.ply` and `summary.json`
 //! ([`summary::RunSummary`]). The dense system is the pipeline `densa run` uses
 //! ([`dense::DensePipeline`], [`dense::run_dense`]). Benchmarks of the kernels and networks
-//! are in [`bench`].
+//! are in [`bench`](mod@bench).
 
 pub mod bench;
 pub mod dense;

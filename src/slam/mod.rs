@@ -81,7 +81,6 @@ pub use rounds::{BACKEND_CPU, BACKEND_WGPU, CORR_SCRATCH_KEEP_BYTES};
 
 use crate::Trajectory;
 use crate::config::{SlamConfig, SystemTuning, reuse_tol_cells};
-use crate::corr::CorrConfig;
 use crate::features::FeatureExtractor;
 use crate::geometry::{Intrinsics, Se3};
 use crate::gpu::GpuContext;
@@ -271,10 +270,7 @@ impl Slam {
         }
         let s = 1.0 / stride as f64;
         let grid_k = intrinsics.scaled(s, s);
-        let corr_config = CorrConfig {
-            levels: config.corr.levels,
-            radius: config.corr.radius,
-        };
+        let corr_config = config.corr;
         let (operator, encoders) = Self::operator_for(&config, tuning, stride)?;
         let buffer = config.video.buffer;
         let setup = Setup {

@@ -42,9 +42,9 @@ use std::sync::Arc;
 /// frontend's (about 28 MB at 320 x 240 with 30 edges) is kept, the final backend's is not.
 pub const CORR_SCRATCH_KEEP_BYTES: usize = 64 << 20;
 
-/// [`Rounds::backend_name`] on the GPU (the name `summary.json` reports).
+/// [`super::Slam::backend_name`] on the GPU (the name `summary.json` reports).
 pub const BACKEND_WGPU: &str = "wgpu";
-/// [`Rounds::backend_name`] on the CPU.
+/// [`super::Slam::backend_name`] on the CPU.
 pub const BACKEND_CPU: &str = "cpu";
 
 /// The last targets and weights an update round gave a set of edges, `[E, H, W, 2]` each.
@@ -282,16 +282,9 @@ impl Rounds {
         }
     }
 
-    /// The BA settings of a round (`[ba]`, with `system.huber_px`).
+    /// The BA settings of a round (`[ba]`).
     pub fn ba_config(&self, setup: &Setup) -> BaConfig {
-        BaConfig {
-            iterations: setup.config.ba.iterations,
-            lm: setup.config.ba.lm,
-            ep: setup.config.ba.ep,
-            min_disp: setup.config.ba.min_disp,
-            huber_px: Some(setup.tuning.huber_px),
-            ..BaConfig::default()
-        }
+        setup.config.ba.clone()
     }
 
     /// Update rounds of a BA over the keyframes `kfs` (slot `a` is keyframe `kfs[a]`; stereo
@@ -360,7 +353,7 @@ impl Rounds {
                             .unwrap_or_else(|| vec![0.0; hw])
                     })
                     .collect(),
-                alpha: setup.config.ba.alpha_depth,
+                alpha: setup.tuning.alpha_depth,
             })
         } else {
             None

@@ -40,10 +40,7 @@ impl Setup {
     /// The frontend's update rounds per keyframe ([`SystemTuning::frontend_iters`], else the
     /// mode's default).
     pub fn frontend_iters(&self) -> usize {
-        self.tuning.frontend_iters.unwrap_or(match self.mode {
-            SlamMode::Rgbd => crate::config::DEFAULT_FRONTEND_ITERS_RGBD,
-            _ => crate::config::DEFAULT_FRONTEND_ITERS,
-        })
+        crate::config::frontend_iters(&self.tuning, self.mode)
     }
 
     /// The reuse tolerance in use ([`SystemTuning::reuse_tol_cells`]), grid cells.
