@@ -1,4 +1,4 @@
-//! The `densa` command line: `demo | run | eval | bench | info`.
+//! The `densa` command line: `demo | run | batch | eval | bench | info | config`.
 //!
 //! `anyhow` lives here only; the library returns typed errors.
 
@@ -62,6 +62,9 @@ enum Command {
     Demo(DemoArgs),
     /// Run SLAM on a dataset folder (TUM RGB-D, EuRoC, KITTI or an image folder).
     Run(RunArgs),
+    /// Run a suite of sequences (a TOML list of `densa run` jobs), resumably, and report
+    /// them (docs/batch.md).
+    Batch(BatchArgs),
     /// Score an estimated trajectory against ground truth (ATE, rotation error, RPE), as evo does.
     Eval(EvalArgs),
     /// Benchmarks of the compute kernels (corr, ba, net).
@@ -256,6 +259,29 @@ struct RunArgs {
 }
 
 #[derive(Args, Debug)]
+struct BatchArgs {
+    /// Suite file (TOML, `[[job]]` tables; see docs/batch.md).
+    #[arg(required_unless_present = "collect")]
+    suite: Option<PathBuf>,
+    /// Batch folder: one folder per job, and results.csv, results.json, report.md.
+    #[arg(long, required_unless_present = "collect")]
+    out: Option<PathBuf>,
+    /// Jobs run at a time.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
+    jobs: u64,
+    /// An earlier batch folder: report per-job changes and mark jobs more than 10 % worse.
+    #[arg(long)]
+    baseline: Option<PathBuf>,
+    /// Print one shell command per job (for GNU parallel, a Slurm array, ...) instead of
+    /// running them.
+    #[arg(long, conflicts_with_all = ["collect", "baseline"])]
+    emit_jobs: bool,
+    /// Build the reports of the batch folder DIR from its finished job folders; runs nothing.
+    #[arg(long, value_name = "DIR", conflicts_with_all = ["suite", "out"])]
+    collect: Option<PathBuf>,
+}
+
+#[derive(Args, Debug)]
 struct EvalArgs {
     /// Ground-truth trajectory (TUM format: `t tx ty tz qx qy qz qw`, world_from_cam).
     gt: PathBuf,
@@ -360,6 +386,7 @@ fn dispatch(cli: &Cli) -> Result<()> {
     match &cli.command {
         Command::Demo(a) => demo(a, &backend_choice(cli), cli.quiet),
         Command::Run(a) => run(a, &backend_choice(cli), cli.quiet),
+        Command::Batch(a) => batch(a, &backend_choice(cli), cli.quiet),
         Command::Eval(a) => eval(a),
         Command::Bench(a) => bench(a, cli.backend),
         Command::Info(a) => info(a, &gpu_options, cli.backend),
@@ -571,6 +598,78 @@ fn run_and_report(
         bail!(
             "the run stopped early ({}); the trajectory so far was written and marked partial",
             summary.stop_reason.as_deref().unwrap_or("unknown reason")
+        );
+    }
+    Ok(())
+}
+
+/// `densa batch`: runs (or emits, or collects) a suite; fails when a job is not ok.
+fn batch(a: &BatchArgs, backend: &BackendChoice, quiet: bool) -> Result<()> {
+    use densa::app::batch::{self, BackendSpec, BuildId, JobEvent, Suite};
+    let report = if let Some(dir) = &a.collect {
+        let report = batch::collect(dir, None, a.baseline.as_deref())?;
+        batch::write_reports(&report)?;
+        report
+    } else {
+        let (Some(file), Some(out)) = (&a.suite, &a.out) else {
+            bail!("densa batch needs SUITE and --out (or --collect DIR)");
+        };
+        let exe = std::env::current_exe().context("locating the densa executable")?;
+        let spec = BackendSpec {
+            backend: backend.request.as_str().to_string(),
+            adapter: backend.adapter.clone(),
+        };
+        let suite = Suite::from_file(file, &spec, &BuildId::of_executable(&exe))?;
+        if a.emit_jobs {
+            for (i, job) in suite.jobs.iter().enumerate() {
+                out!("{}", batch::shell_command(&exe, out, job, i));
+            }
+            return Ok(());
+        }
+        let bar = progress(suite.jobs.len() as u64, quiet, "jobs");
+        let options = batch::BatchOptions {
+            exe,
+            out: out.clone(),
+            jobs: usize::try_from(a.jobs).unwrap_or(usize::MAX),
+        };
+        let outcome = batch::run_batch(
+            &suite,
+            &options,
+            a.baseline.as_deref(),
+            |event| match event {
+                JobEvent::Skipped(name) => {
+                    bar.println(format!("{name}: complete in {}, skipped", out.display()));
+                    bar.inc(1);
+                }
+                JobEvent::Started(name) => bar.set_message(name.clone()),
+                JobEvent::Finished(name, ok) => {
+                    if !ok {
+                        bar.println(format!("{name}: failed (see its log.txt)"));
+                    }
+                    bar.inc(1);
+                }
+            },
+        )?;
+        bar.finish_and_clear();
+        out!(
+            "densa batch: {} jobs, {} run, {} skipped (complete)",
+            suite.jobs.len(),
+            outcome.ran,
+            outcome.skipped
+        );
+        outcome.report
+    };
+    out!("reports in {}", report.dir.join("report.md").display());
+    let worse = report.worse();
+    if worse > 0 {
+        out!("{worse} jobs worse than the baseline (marked in report.md)");
+    }
+    let failed = report.failures();
+    if failed > 0 {
+        bail!(
+            "{failed} of {} jobs not ok (see {})",
+            report.jobs.len(),
+            report.dir.join("report.md").display()
         );
     }
     Ok(())

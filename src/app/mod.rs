@@ -6,8 +6,10 @@
 //! out) and writes `trajectory.tum`, `keyframes.tum`, `points.ply` and `summary.json`
 //! ([`summary::RunSummary`]). The dense system is the pipeline `densa run` uses
 //! ([`dense::DensePipeline`], [`dense::run_dense`]). Benchmarks of the kernels and networks
-//! are in [`bench`](mod@bench).
+//! are in [`bench`](mod@bench); suites of runs, each in its own process, with their reports in
+//! [`batch`].
 
+pub mod batch;
 pub mod bench;
 pub mod dense;
 pub mod pipeline;
