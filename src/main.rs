@@ -638,13 +638,16 @@ fn batch(a: &BatchArgs, backend: &BackendChoice, quiet: bool) -> Result<()> {
             a.baseline.as_deref(),
             |event| match event {
                 JobEvent::Skipped(name) => {
-                    bar.println(format!("{name}: complete in {}, skipped", out.display()));
+                    if !quiet {
+                        bar.suspend(|| eprintln!("{name}: complete in {}, skipped", out.display()));
+                    }
                     bar.inc(1);
                 }
                 JobEvent::Started(name) => bar.set_message(name.clone()),
                 JobEvent::Finished(name, ok) => {
                     if !ok {
-                        bar.println(format!("{name}: failed (see its log.txt)"));
+                        let log = out.join(name).join("log.txt");
+                        bar.suspend(|| eprintln!("{name}: failed (log: {})", log.display()));
                     }
                     bar.inc(1);
                 }

@@ -319,9 +319,6 @@ fn run_job(exe: &Path, out: &Path, job: &JobSpec, index: usize) -> Result<bool, 
         .stderr(log_err)
         .status()
         .map_err(|e| BatchError::io(exe.to_path_buf(), e))?;
-    if !status.success() {
-        tracing::warn!(job = %job.name, %status, "job failed; see {}", log_path.display());
-    }
     Ok(status.success())
 }
 

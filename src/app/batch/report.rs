@@ -10,7 +10,7 @@
 //! Still camera: a constant estimate has all its positions at one point, so neither SE3 nor
 //! Sim3 alignment can do better than put that point at the centroid `c` of the matched
 //! ground-truth positions `p_i`: its ATE is `sqrt(mean_i |p_i − c|²)`. The matched positions
-//! are the ground-truth poses that [`crate::eval::associate`] pairs with the stamps of the
+//! are the ground-truth poses that [`crate::eval::associate()`] pairs with the stamps of the
 //! run's `trajectory.tum` (evo's association, [`crate::eval::DEFAULT_MAX_DIFF_SECS`]).
 //!
 //! Per mode ([`ModeSummary`]): mean ATE, rotation and fps over the jobs that finished with
@@ -201,7 +201,7 @@ pub fn still_camera_ate(ground_truth: &Trajectory, stamps: &[f64]) -> Option<f64
     Some(mean_sq.sqrt())
 }
 
-/// Reads `DIR/<name>/job.json` of every job folder in `dir` (all of them, or those named in
+/// Reads `DIR/<name>/job.json` of every job folder in `dir` (made absolute) (all of them, or those named in
 /// `only`) and builds the report, against `baseline` (an earlier batch folder's
 /// `results.json`) when given.
 pub fn collect(
@@ -234,7 +234,7 @@ pub fn collect(
         None => Vec::new(),
     };
     Ok(BatchReport {
-        dir: dir.to_path_buf(),
+        dir: super::suite::absolute(dir),
         jobs,
         modes,
         baseline: baseline.map(Path::to_path_buf),
