@@ -231,6 +231,23 @@ fn batch_runs_resumes_records_failures_emits_and_collects() {
         "{}",
         text(&o)
     );
+
+    // A baseline folder without results.json is read from its job folders.
+    std::fs::remove_file(emitted.join("results.json")).unwrap();
+    densa(
+        &[
+            "batch",
+            "--collect",
+            out_s,
+            "--baseline",
+            emitted.to_str().unwrap(),
+        ],
+        &data,
+    );
+    let r = results(&out);
+    assert_eq!(r.deltas.len(), 2);
+    assert!(r.deltas.iter().all(|d| !d.new), "{:?}", r.deltas);
+    assert!(r.deltas[0].base_ate_m.is_some());
 }
 
 #[test]

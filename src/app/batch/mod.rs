@@ -255,7 +255,7 @@ pub fn run_batch(
     std::fs::create_dir_all(&out).map_err(|e| BatchError::io(out.clone(), e))?;
     if let Some(b) = baseline {
         // Read now so that a wrong baseline fails before the jobs run.
-        report::read_results(b)?;
+        report::read_baseline(b)?;
     }
     let mut todo = Vec::new();
     for (i, job) in suite.jobs.iter().enumerate() {

@@ -201,9 +201,9 @@ pub fn still_camera_ate(ground_truth: &Trajectory, stamps: &[f64]) -> Option<f64
     Some(mean_sq.sqrt())
 }
 
-/// Reads `DIR/<name>/job.json` of every job folder in `dir` (made absolute) (all of them, or those named in
-/// `only`) and builds the report, against `baseline` (an earlier batch folder's
-/// `results.json`) when given.
+/// Reads the `job.json` of every job folder in `dir` (all of them, or those named in `only`)
+/// and builds the report (its `dir` made absolute), against `baseline` (an earlier batch
+/// folder, [`read_baseline`]) when given.
 pub fn collect(
     dir: &Path,
     only: Option<&[String]>,
@@ -221,16 +221,16 @@ pub fn collect(
         if only.is_some_and(|names| !names.contains(&record.job.name)) {
             continue;
         }
-        records.push(record);
+        records.push((entry.path(), record));
     }
-    records.sort_by(|a, b| (a.index, &a.job.name).cmp(&(b.index, &b.job.name)));
+    records.sort_by(|(_, a), (_, b)| (a.index, &a.job.name).cmp(&(b.index, &b.job.name)));
     let jobs: Vec<JobResult> = records
         .iter()
-        .map(|r| job_result(&dir.join(&r.job.name), &r.job))
+        .map(|(folder, r)| job_result(folder, &r.job))
         .collect();
     let modes = mode_summaries(&jobs);
     let deltas = match baseline {
-        Some(b) => compare(&jobs, &read_results(b)?.jobs),
+        Some(b) => compare(&jobs, &read_baseline(b)?.jobs),
         None => Vec::new(),
     };
     Ok(BatchReport {
@@ -246,6 +246,16 @@ pub fn collect(
 pub fn read_record(file: &Path) -> Result<JobRecord, BatchError> {
     let text = std::fs::read_to_string(file).map_err(|e| BatchError::io(file.to_path_buf(), e))?;
     serde_json::from_str(&text).map_err(|e| BatchError::parse(file.to_path_buf(), e.to_string()))
+}
+
+/// An earlier batch's results: its `DIR/results.json`, or, without one, what [`collect`]
+/// finds in its job folders.
+pub fn read_baseline(dir: &Path) -> Result<BatchReport, BatchError> {
+    if dir.join("results.json").is_file() {
+        read_results(dir)
+    } else {
+        collect(dir, None, None)
+    }
 }
 
 /// Reads an earlier batch's `DIR/results.json`.

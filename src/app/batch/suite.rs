@@ -172,12 +172,12 @@ impl Suite {
             .parent()
             .map(Path::to_path_buf)
             .unwrap_or_else(|| PathBuf::from("."));
-        Self::from_str(&text, file, &base, backend, densa)
+        Self::from_toml_str(&text, file, &base, backend, densa)
     }
 
     /// Parses suite text; `file` names it in errors and `base` is the folder relative paths
     /// resolve against.
-    pub fn from_str(
+    pub fn from_toml_str(
         text: &str,
         file: &Path,
         base: &Path,
@@ -263,9 +263,15 @@ fn parse_job(
 
     let name = required("name")?;
     check_name(&name)?;
-    let path = resolve_path(&expand_data(&required("path")?)?, base);
+    let raw_path = required("path")?;
+    let path = resolve_path(&expand_data(&raw_path)?, base);
     if !path.is_dir() {
-        return Err(format!("dataset folder {} not found", path.display()));
+        let hint = if raw_path.contains("${DENSA_DATA}") {
+            " (set DENSA_DATA to the folder of the datasets)"
+        } else {
+            ""
+        };
+        return Err(format!("dataset folder {} not found{hint}", path.display()));
     }
     let format = required("format")?;
     let parsed_format: DatasetFormat = format.parse().map_err(|e| format!("format: {e}"))?;
@@ -400,7 +406,7 @@ mod tests {
 
     fn parse(text: &str) -> Result<Suite, BatchError> {
         let dir = std::env::temp_dir();
-        Suite::from_str(
+        Suite::from_toml_str(
             text,
             Path::new("test.toml"),
             &dir,
