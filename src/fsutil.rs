@@ -1,7 +1,8 @@
-//! Filesystem helpers: atomic writes, so that a crash never leaves a half-written output.
+//! Filesystem helpers: atomic writes, so that a crash never leaves a half-written output, and
+//! output sets staged in a hidden folder and moved into place together ([`StagedDir`]).
 
 use std::io::Write;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 /// Writes a file atomically: the content goes to a temporary file beside `path`, is flushed and
 /// synced, then renamed over `path`. Readers see either the old file or the whole new one.
@@ -32,4 +33,88 @@ pub fn write_atomic(
         let _ = std::fs::remove_file(&tmp);
     }
     result
+}
+
+/// A set of files written together: each goes into a fresh hidden folder inside the output
+/// folder (`DIR/.densa-staging-PID-N`), and [`StagedDir::commit`] moves them into place, the
+/// marker file (e.g. `summary.json`) removed first and moved in last. A reader that finds the
+/// marker therefore finds beside it only files of the same set. The staging folder is removed
+/// when the value is dropped, committed or not.
+#[derive(Debug)]
+pub struct StagedDir {
+    dir: PathBuf,
+    staging: PathBuf,
+}
+
+/// Why an output folder cannot be used: `dir` exists as a file, lies under a file, or cannot
+/// be created or written.
+#[derive(Debug, thiserror::Error)]
+#[error("output folder {}: {message}", dir.display())]
+pub struct OutputDirError {
+    /// The output folder.
+    pub dir: PathBuf,
+    /// What is wrong with it.
+    pub message: String,
+}
+
+impl StagedDir {
+    /// Creates `dir` (and its parents) when missing and a fresh staging folder inside it, so
+    /// that a folder that cannot hold the outputs is found before any work is done.
+    pub fn create(dir: &Path) -> Result<Self, OutputDirError> {
+        let fail = |message: String| OutputDirError {
+            dir: dir.to_path_buf(),
+            message,
+        };
+        if dir.exists() && !dir.is_dir() {
+            return Err(fail("exists and is not a folder".into()));
+        }
+        if let Err(e) = std::fs::create_dir_all(dir) {
+            // The first ancestor that exists but is not a folder, if any, explains ENOTDIR.
+            let file = dir.ancestors().skip(1).find(|a| a.exists() && !a.is_dir());
+            return Err(fail(match file {
+                Some(f) => format!("cannot be created: {} is a file", f.display()),
+                None => format!("cannot be created: {e}"),
+            }));
+        }
+        static NEXT: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+        let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let staging = dir.join(format!(".densa-staging-{}-{n}", std::process::id()));
+        std::fs::create_dir(&staging).map_err(|e| fail(format!("not writable: {e}")))?;
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            staging,
+        })
+    }
+
+    /// The output folder.
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// The staging folder the set's files are written into.
+    pub fn path(&self) -> &Path {
+        &self.staging
+    }
+
+    /// Moves `files` (names inside the staging folder) into `dest` (the output folder or a
+    /// folder inside it, created when missing), then `marker` last; a `marker` already in
+    /// `dest` is removed first.
+    pub fn commit(self, dest: &Path, files: &[&str], marker: &str) -> std::io::Result<()> {
+        std::fs::create_dir_all(dest)?;
+        match std::fs::remove_file(dest.join(marker)) {
+            Err(e) if e.kind() != std::io::ErrorKind::NotFound => return Err(e),
+            _ => {}
+        }
+        for name in files.iter().chain([&marker]) {
+            std::fs::rename(self.staging.join(name), dest.join(name))?;
+        }
+        Ok(())
+    }
+}
+
+impl Drop for StagedDir {
+    fn drop(&mut self) {
+        // Best effort: after a commit the folder is empty, after a failure its files are useless.
+        let _ = std::fs::remove_dir_all(&self.staging);
+    }
 }

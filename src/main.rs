@@ -328,26 +328,111 @@ fn progress(len: u64, quiet: bool, what: &str) -> ProgressBar {
     bar
 }
 
-/// `println!` that ends the process quietly when stdout is closed early (`densa eval … | head`)
-/// instead of panicking, and reports any other write error.
-macro_rules! out {
-    ($($arg:tt)*) => {{
-        use std::io::Write as _;
-        if let Err(e) = writeln!(std::io::stdout().lock(), $($arg)*) {
-            if e.kind() == std::io::ErrorKind::BrokenPipe {
-                std::process::exit(0);
-            }
+/// Set once stdout is closed (`densa run … | head`): later output is dropped, the work goes on.
+static STDOUT_CLOSED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+/// Set once a write to stdout failed otherwise (e.g. a full disk): reported at once, and the
+/// process exits with status 1 when its work is done.
+static STDOUT_FAILED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Writes `text` to stdout. A closed stdout (broken pipe) silences the rest of the output
+/// quietly; any other write error is reported on stderr once and makes the exit status 1.
+/// Neither stops the command, so its files are still written.
+fn write_stdout(text: std::fmt::Arguments<'_>) {
+    use std::io::Write as _;
+    use std::sync::atomic::Ordering;
+    if STDOUT_CLOSED.load(Ordering::Relaxed) || STDOUT_FAILED.load(Ordering::Relaxed) {
+        return;
+    }
+    let mut stdout = std::io::stdout().lock();
+    if let Err(e) = stdout.write_fmt(text).and_then(|()| stdout.flush()) {
+        if e.kind() == std::io::ErrorKind::BrokenPipe {
+            STDOUT_CLOSED.store(true, Ordering::Relaxed);
+        } else {
+            STDOUT_FAILED.store(true, Ordering::Relaxed);
             eprintln!("error: writing to stdout: {e}");
-            std::process::exit(1);
         }
-    }};
+    }
+}
+
+/// `println!` through [`write_stdout`]: never panics on a closed or failing stdout.
+macro_rules! out {
+    ($($arg:tt)*) => {
+        write_stdout(format_args!("{}\n", format_args!($($arg)*)))
+    };
+}
+
+/// `print!` through [`write_stdout`].
+macro_rules! out_raw {
+    ($($arg:tt)*) => {
+        write_stdout(format_args!($($arg)*))
+    };
+}
+
+/// A run stopped by a signal: the outputs are written; the process exits with `128 + signal`
+/// (130 for SIGINT, 143 for SIGTERM), as a shell reports a command the signal ended.
+#[derive(Debug)]
+struct Interrupted {
+    /// The signal.
+    signal: i32,
+    /// Where the outputs went.
+    written: String,
+}
+
+impl std::fmt::Display for Interrupted {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "interrupted by {}; the frames so far were written to {} and marked partial",
+            densa::app::signal_name(self.signal),
+            self.written
+        )
+    }
+}
+
+impl std::error::Error for Interrupted {}
+
+/// Points `XDG_RUNTIME_DIR` at a private folder when it is unset or not a folder: the Vulkan
+/// loader's window-system layers (libwayland) print `error: XDG_RUNTIME_DIR is invalid or not
+/// set in the environment.` while densa only lists adapters, which reads like a failure of a
+/// run that succeeds. The folder (`$TMPDIR/densa-runtime-UID`, mode 0700) is only ever empty.
+/// Called first in `main`, before any thread exists (`set_var` is unsound beside other threads
+/// reading the environment).
+fn ensure_runtime_dir() {
+    let valid = std::env::var_os("XDG_RUNTIME_DIR")
+        .map(PathBuf::from)
+        .is_some_and(|d| d.is_absolute() && d.is_dir());
+    if valid {
+        return;
+    }
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::{DirBuilderExt, MetadataExt};
+        let uid = std::fs::metadata("/proc/self").map(|m| m.uid()).ok();
+        let Some(uid) = uid else { return };
+        let dir = std::env::temp_dir().join(format!("densa-runtime-{uid}"));
+        let _ = std::fs::DirBuilder::new().mode(0o700).create(&dir);
+        let ours = std::fs::symlink_metadata(&dir)
+            .is_ok_and(|m| m.is_dir() && m.uid() == uid && m.mode() & 0o077 == 0);
+        if ours {
+            // SAFETY: no other thread exists yet (see above).
+            unsafe { std::env::set_var("XDG_RUNTIME_DIR", &dir) };
+        }
+    }
 }
 
 fn main() {
+    ensure_runtime_dir();
     let cli = Cli::parse();
     init_logging(cli.verbose, cli.quiet);
     if let Err(e) = dispatch(&cli) {
+        if let Some(Interrupted { signal, .. }) = e.downcast_ref::<Interrupted>() {
+            eprintln!("{e}");
+            std::process::exit(128 + signal);
+        }
         eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+    if STDOUT_FAILED.load(std::sync::atomic::Ordering::Relaxed) {
         std::process::exit(1);
     }
 }
@@ -456,7 +541,16 @@ fn demo(a: &DemoArgs, backend: &BackendChoice, quiet: bool) -> Result<()> {
     let prior = a.prior.apply(mode, &mut slam_config)?;
     a.update.apply(&mut slam_config)?;
     let dataset = SimDataset::new(scene, mode == SlamMode::Stereo);
-    run_and_report(&dataset, mode, slam_config, prior, &a.out, backend, quiet)
+    run_and_report(
+        &dataset,
+        mode,
+        slam_config,
+        prior,
+        &a.out,
+        backend,
+        quiet,
+        None,
+    )
 }
 
 fn run(a: &RunArgs, backend: &BackendChoice, quiet: bool) -> Result<()> {
@@ -508,6 +602,7 @@ fn run(a: &RunArgs, backend: &BackendChoice, quiet: bool) -> Result<()> {
         &a.out,
         backend,
         quiet,
+        Some((&a.dir, format)),
     )
 }
 
@@ -533,10 +628,15 @@ fn print_config(a: &ConfigArgs) -> Result<()> {
         config = config.resolved_for(mode);
         origin.push_str(&format!(" --mode {}", mode.as_str()));
     }
-    print!("# densa config {origin}\n{}", config.to_commented_toml()?);
+    out_raw!("# densa config {origin}\n{}", config.to_commented_toml()?);
     Ok(())
 }
 
+/// Runs the dense system on `dataset` into `out` and prints its summary. `source` (the
+/// dataset's folder and layout) names the missing file when the mode does not fit the data.
+/// SIGINT and SIGTERM stop the run at the next frame; the frames so far are written, and the
+/// error is [`Interrupted`].
+#[allow(clippy::too_many_arguments)]
 fn run_and_report(
     dataset: &dyn densa::io::Dataset,
     mode: SlamMode,
@@ -545,6 +645,7 @@ fn run_and_report(
     out: &std::path::Path,
     backend: &BackendChoice,
     quiet: bool,
+    source: Option<(&std::path::Path, densa::io::DatasetFormat)>,
 ) -> Result<()> {
     let (w, h) = dataset.image_size();
     tracing::info!(
@@ -563,13 +664,28 @@ fn run_and_report(
         adapter: backend.adapter.clone(),
         prior,
     };
+    densa::app::check_mode_inputs(dataset, &options, source)?;
+    densa::app::stop_on_signals().context("installing the SIGINT/SIGTERM handlers")?;
     let (summary, _) = run_dense(dataset, &options, |_| bar.inc(1))?;
     bar.finish_and_clear();
-    print!("{}", summary.to_table());
-    out!("outputs in {}", out.display());
+    out_raw!("{}", summary.to_table());
+    out!("outputs in {}", summary.out_dir.display());
+    // Where the partial outputs went, and the complete run they did not replace.
+    let written = if summary.out_dir == out {
+        summary.out_dir.display().to_string()
+    } else {
+        format!(
+            "{} (the complete earlier run in {} is kept)",
+            summary.out_dir.display(),
+            out.display()
+        )
+    };
+    if let Some(signal) = densa::app::stop_signal().filter(|_| summary.partial) {
+        return Err(Interrupted { signal, written }.into());
+    }
     if summary.partial {
         bail!(
-            "the run stopped early ({}); the trajectory so far was written and marked partial",
+            "the run stopped early ({}); the trajectory so far was written to {written} and marked partial",
             summary.stop_reason.as_deref().unwrap_or("unknown reason")
         );
     }
@@ -646,7 +762,7 @@ fn bench(a: &BenchArgs, backend: BackendRequest) -> Result<()> {
             if a.json {
                 out!("{}", serde_json::to_string_pretty(&report)?);
             } else {
-                print!("{}", report.table());
+                out_raw!("{}", report.table());
             }
             Ok(())
         }

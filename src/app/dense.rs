@@ -9,8 +9,10 @@ use super::pipeline::{Pipeline, PipelineOutput, PipelineStats};
 use super::run::{RunError, RunResult, resolve_run_backend, run_dataset};
 use super::summary::RunSummary;
 use crate::config::{SlamConfig, SlamMode};
-use crate::io::{Dataset, Frame};
+use crate::io::{Dataset, DatasetFormat, Frame};
+use crate::prior::ModelSpec;
 use crate::slam::{Slam, SlamError, StageSecs};
+use std::path::Path;
 
 /// Options of a dense run ([`run_dense`]).
 #[derive(Clone, Debug)]
@@ -212,13 +214,89 @@ impl Pipeline for DensePipeline {
     }
 }
 
+/// Checks, before a run, that `dataset` has what `options.mode` reads: depth maps for `rgbd`
+/// and for `prior` with a simulated model (which degrades the true depth), a stereo pair for
+/// `stereo`, a depth model for `prior`. `source` (the dataset's folder and layout) lets the
+/// message name the missing file; the message also names a mode that would work.
+pub fn check_mode_inputs(
+    dataset: &dyn Dataset,
+    options: &RunOptions,
+    source: Option<(&Path, DatasetFormat)>,
+) -> Result<(), RunError> {
+    let has_depth = dataset.has_depth();
+    // Depth the folder has though the dataset was opened without it (as for stereo).
+    let lists_depth = has_depth || source.is_some_and(|(dir, format)| format.lists_depth(dir));
+    let has_stereo = dataset.stereo().is_some();
+    let no_depth = || match source {
+        Some((dir, format)) => format.missing_depth(dir),
+        None => format!("dataset {} has no depth maps", dataset.name()),
+    };
+    let no_stereo = || match source {
+        Some((dir, format)) => format.missing_stereo(dir),
+        None => format!("dataset {} has no stereo pair", dataset.name()),
+    };
+    let other_modes = |instead_of: SlamMode| {
+        let mut modes = vec!["mono"];
+        if has_stereo {
+            modes.push("stereo");
+        }
+        if lists_depth {
+            modes.push("rgbd");
+        }
+        let modes: Vec<String> = modes
+            .into_iter()
+            .filter(|m| *m != instead_of.as_str())
+            .map(|m| format!("--mode {m}"))
+            .collect();
+        modes.join(" or ")
+    };
+    let fail = |message: String| Err(RunError::Input(message));
+    match options.mode {
+        SlamMode::Rgbd if !has_depth => fail(format!(
+            "--mode rgbd needs depth images: {}; use {} (or --mode prior with --depth-model FILE.onnx)",
+            no_depth(),
+            other_modes(SlamMode::Rgbd)
+        )),
+        SlamMode::Stereo if !has_stereo => fail(format!(
+            "--mode stereo needs a stereo pair: {}; use {}",
+            no_stereo(),
+            other_modes(SlamMode::Stereo)
+        )),
+        SlamMode::Prior => match &options.prior {
+            None => fail(
+                "--mode prior needs a depth model: --depth-model FILE.onnx or simulated[:seed]"
+                    .into(),
+            ),
+            Some(spec) => {
+                let simulated = std::iter::once(&spec.depth_model)
+                    .chain(&spec.metric_model)
+                    .any(|m| matches!(m, ModelSpec::Simulated { .. }));
+                if simulated && !has_depth {
+                    fail(format!(
+                        "--mode prior with a simulated model (the default --depth-model) needs \
+                         the dataset's depth images: {}; pass --depth-model FILE.onnx \
+                         (and an ONNX --metric-model, if any), or use {}",
+                        no_depth(),
+                        other_modes(SlamMode::Prior)
+                    ))
+                } else {
+                    Ok(())
+                }
+            }
+        },
+        _ => Ok(()),
+    }
+}
+
 /// Runs the dense system over every frame of `dataset` with `options` ([`run_dataset`]),
-/// calling `progress(i)` after each, and writes the outputs into `options.out`.
+/// calling `progress(i)` after each, and writes the outputs into `options.out`. What the mode
+/// reads is checked first ([`check_mode_inputs`]).
 pub fn run_dense(
     dataset: &dyn Dataset,
     options: &RunOptions,
     progress: impl FnMut(usize) + Send,
 ) -> RunResult<DenseStats> {
+    check_mode_inputs(dataset, options, None)?;
     run_dataset(
         dataset,
         &options.out,

@@ -14,7 +14,12 @@ pub mod pipeline;
 pub mod run;
 pub mod summary;
 
-pub use dense::{DensePipeline, DenseRunSummary, DenseStats, RunOptions, run_dense};
+pub use dense::{
+    DensePipeline, DenseRunSummary, DenseStats, RunOptions, check_mode_inputs, run_dense,
+};
 pub use pipeline::{Pipeline, PipelineOutput, PipelineStats};
-pub use run::{RunError, RunResult, resolve_run_backend, run_dataset, write_outputs};
+pub use run::{
+    RunError, RunResult, resolve_run_backend, run_dataset, signal_name, stop_on_signals, stop_signal,
+    write_outputs,
+};
 pub use summary::{AccuracySummary, RunSummary, peak_rss_bytes};

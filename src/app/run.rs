@@ -2,10 +2,17 @@
 //! `densa demo`).
 //!
 //! `OUT/trajectory.tum` (every processed frame, `world_from_cam`), `OUT/keyframes.tum`,
-//! `OUT/points.ply` and `OUT/summary.json`, each written atomically. When a frame fails
-//! midway, or the pipeline gives up ([`Pipeline::stopped`]), the pipeline still finishes on
-//! the frames so far, every output is written, and the summary is marked `"partial": true`
-//! with the reason.
+//! `OUT/points.ply` and `OUT/summary.json`. When a frame fails midway, the pipeline gives up
+//! ([`Pipeline::stopped`]) or the process is asked to stop ([`stop_on_signals`]: SIGINT,
+//! SIGTERM), the pipeline still finishes on the frames so far, every output is written, and
+//! the summary is marked `"partial": true` with the reason.
+//!
+//! The outputs are one set ([`crate::fsutil::StagedDir`]): the output folder and a staging
+//! folder inside it are made before the pipeline is set up (so an unusable `OUT` fails at
+//! once), the files are written there, and moved into place only when all are written, the
+//! summary removed first and moved in last: a folder with a `summary.json` never mixes two
+//! runs. A partial run never replaces a complete one (an `OUT/summary.json` with
+//! `"partial": false`): it goes to `OUT/partial/` instead ([`RunSummary::out_dir`]).
 //!
 //! The frames are read and decoded ahead on a loader thread ([`crate::io::for_each_prefetched`]);
 //! a frame is processed once the next one has arrived, which the pipeline sees with it, and
@@ -17,7 +24,10 @@ use crate::config::SlamMode;
 use crate::eval::{Alignment, EvalOptions, evaluate};
 use crate::io::{Dataset, Frame};
 use crate::slam::SlamError;
-use std::path::Path;
+use crate::fsutil::StagedDir;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
 
 /// Errors of a run: bad setup, a pipeline that could not finish, or an output that could not
@@ -33,6 +43,12 @@ pub enum RunError {
     /// The pipeline failed to finish ([`Pipeline::finish`]).
     #[error(transparent)]
     Pipeline(Box<dyn std::error::Error + Send + Sync>),
+    /// The dataset lacks what the mode reads (depth, a stereo pair, a depth model).
+    #[error("{0}")]
+    Input(String),
+    /// The output folder cannot be used.
+    #[error(transparent)]
+    OutputDir(#[from] crate::fsutil::OutputDirError),
     /// An output could not be written.
     #[error("writing {path}: {message}")]
     Write {
@@ -50,6 +66,53 @@ fn write_err(path: &Path, e: impl std::fmt::Display) -> RunError {
     RunError::Write {
         path: path.to_path_buf(),
         message: e.to_string(),
+    }
+}
+
+/// The signal that asked the run to stop (0: none), shared with the handlers.
+fn stop_flag() -> &'static Arc<AtomicUsize> {
+    static FLAG: std::sync::OnceLock<Arc<AtomicUsize>> = std::sync::OnceLock::new();
+    FLAG.get_or_init(|| Arc::new(AtomicUsize::new(0)))
+}
+
+/// Makes SIGINT and SIGTERM stop [`run_dataset`] at the next frame instead of ending the
+/// process: the run finishes on the frames so far and writes them, marked partial with the
+/// signal as the stop reason. A second signal while the flag is set ends the process at once
+/// (exit status 1), for a finish that takes too long. Without this the signals keep their
+/// default action.
+pub fn stop_on_signals() -> std::io::Result<()> {
+    use signal_hook::consts::{SIGINT, SIGTERM};
+    static INSTALLED: std::sync::Mutex<bool> = std::sync::Mutex::new(false);
+    let mut installed = INSTALLED.lock().unwrap_or_else(|e| e.into_inner());
+    if *installed {
+        return Ok(());
+    }
+    let signalled = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    for signal in [SIGINT, SIGTERM] {
+        // The actions run in this order: the shutdown sees the flag as the earlier signals
+        // left it.
+        signal_hook::flag::register_conditional_shutdown(signal, 1, Arc::clone(&signalled))?;
+        signal_hook::flag::register(signal, Arc::clone(&signalled))?;
+        signal_hook::flag::register_usize(signal, Arc::clone(stop_flag()), signal as usize)?;
+    }
+    *installed = true;
+    Ok(())
+}
+
+/// The signal ([`stop_on_signals`]) that asked the run to stop, if any.
+pub fn stop_signal() -> Option<i32> {
+    match stop_flag().load(Ordering::SeqCst) {
+        0 => None,
+        s => i32::try_from(s).ok(),
+    }
+}
+
+/// The usual name of a stop signal (`SIGINT`, `SIGTERM`), else `signal N`.
+pub fn signal_name(signal: i32) -> String {
+    match signal {
+        signal_hook::consts::SIGINT => "SIGINT".into(),
+        signal_hook::consts::SIGTERM => "SIGTERM".into(),
+        s => format!("signal {s}"),
     }
 }
 
@@ -95,8 +158,9 @@ pub fn resolve_run_backend(
 }
 
 /// Runs the pipeline that `setup` builds over every frame of `dataset`, calling
-/// `progress(i)` after each, and writes the outputs into `out`. The wall time counts from
-/// `setup` on. A frame that fails, or a pipeline that stops, ends the run early with partial
+/// `progress(i)` after each, and writes the outputs into `out` (made, with its staging
+/// folder, before `setup`). The wall time counts from `setup` on. A frame that fails, a
+/// pipeline that stops, or a stop signal ([`stop_on_signals`]) ends the run early with partial
 /// outputs.
 pub fn run_dataset<P: Pipeline>(
     dataset: &dyn Dataset,
@@ -104,6 +168,7 @@ pub fn run_dataset<P: Pipeline>(
     setup: impl FnOnce() -> Result<P, RunError>,
     mut progress: impl FnMut(usize) + Send,
 ) -> RunResult<P::Stats> {
+    let staged = StagedDir::create(out)?;
     let started = Instant::now();
     let mut pipeline = setup()?;
     let name = pipeline.name().to_string();
@@ -119,6 +184,10 @@ pub fn run_dataset<P: Pipeline>(
                         (i, frame): (usize, Frame),
                         next: Option<&Frame>,
                         stop_reason: &mut Option<String>| {
+            if let Some(signal) = stop_signal() {
+                *stop_reason = Some(format!("interrupted by {}", signal_name(signal)));
+                return false;
+            }
             if let Err(e) = pipeline.process(&frame, next) {
                 *stop_reason = Some(format!("frame {i}: {e}"));
                 return false;
@@ -158,7 +227,7 @@ pub fn run_dataset<P: Pipeline>(
     let output = output.map_err(|e| RunError::Pipeline(Box::new(e)))?;
     let wall_s = started.elapsed().as_secs_f64();
     let accuracy = evaluate_run(dataset, mode, &output);
-    let summary = RunSummary {
+    let mut summary = RunSummary {
         dataset: dataset.name().to_string(),
         pipeline: name,
         mode,
@@ -178,8 +247,9 @@ pub fn run_dataset<P: Pipeline>(
         ate_rmse_m: accuracy.as_ref().map(|a| a.ate_rmse_m),
         accuracy,
         stats: output.stats.clone(),
+        out_dir: PathBuf::new(),
     };
-    write_outputs(out, &summary, &output)?;
+    summary.out_dir = write_staged(staged, &summary, &output)?;
     Ok((summary, output))
 }
 
@@ -217,30 +287,61 @@ fn evaluate_run<S>(
     }
 }
 
-/// Writes the four outputs atomically.
+/// The names of a run's outputs, the summary (the set's marker) last.
+const OUTPUT_FILES: [&str; 3] = ["trajectory.tum", "keyframes.tum", "points.ply"];
+/// The summary, moved into place last.
+const SUMMARY_FILE: &str = "summary.json";
+
+/// Writes the four outputs into `out` as one set (module docs), and returns the folder they
+/// went to: `out`, or `out/partial` for a partial run beside a complete one.
 pub fn write_outputs<S: PipelineStats>(
     out: &Path,
     summary: &RunSummary<S>,
     output: &PipelineOutput<S>,
-) -> Result<(), RunError> {
-    std::fs::create_dir_all(out).map_err(|e| write_err(out, e))?;
-    let p = out.join("trajectory.tum");
+) -> Result<PathBuf, RunError> {
+    write_staged(StagedDir::create(out)?, summary, output)
+}
+
+/// Whether `dir/summary.json` is the summary of a complete run (`"partial": false`).
+fn holds_complete_run(dir: &Path) -> bool {
+    std::fs::read_to_string(dir.join(SUMMARY_FILE))
+        .ok()
+        .and_then(|text| serde_json::from_str::<serde_json::Value>(&text).ok())
+        .is_some_and(|v| v["partial"] == serde_json::Value::Bool(false))
+}
+
+fn write_staged<S: PipelineStats>(
+    staged: StagedDir,
+    summary: &RunSummary<S>,
+    output: &PipelineOutput<S>,
+) -> Result<PathBuf, RunError> {
+    let dir = staged.path();
+    let p = dir.join(OUTPUT_FILES[0]);
     output
         .trajectory
         .write_tum(&p)
         .map_err(|e| write_err(&p, e))?;
-    let p = out.join("keyframes.tum");
+    let p = dir.join(OUTPUT_FILES[1]);
     output
         .keyframes
         .write_tum(&p)
         .map_err(|e| write_err(&p, e))?;
-    let p = out.join("points.ply");
+    let p = dir.join(OUTPUT_FILES[2]);
     crate::io::ply::write_ply(&p, &output.points).map_err(|e| write_err(&p, e))?;
-    let p = out.join("summary.json");
+    let p = dir.join(SUMMARY_FILE);
     crate::fsutil::write_atomic(&p, |w| {
         serde_json::to_writer_pretty(&mut *w, summary).map_err(std::io::Error::other)?;
         writeln!(w)
     })
     .map_err(|e| write_err(&p, e))?;
-    Ok(())
+    let out = staged.dir().to_path_buf();
+    let dest = if summary.partial && holds_complete_run(&out) {
+        out.join("partial")
+    } else {
+        out
+    };
+    staged
+        .commit(&dest, &OUTPUT_FILES, SUMMARY_FILE)
+        .map_err(|e| write_err(&dest, e))?;
+    Ok(dest)
 }

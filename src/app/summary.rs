@@ -74,6 +74,10 @@ pub struct RunSummary<S> {
     /// The pipeline's own statistics, at the top level of `summary.json`.
     #[serde(flatten)]
     pub stats: S,
+    /// The folder the outputs were written to: the output folder, or its `partial/` folder
+    /// for a partial run beside a complete one ([`super::run`]). Not part of `summary.json`.
+    #[serde(skip)]
+    pub out_dir: std::path::PathBuf,
 }
 
 /// Peak resident set size from `/proc/self/status` (`VmHWM`), bytes.

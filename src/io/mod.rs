@@ -212,6 +212,47 @@ impl std::fmt::Display for DatasetFormat {
     }
 }
 
+impl DatasetFormat {
+    /// Whether a folder `dir` of this layout lists depth maps (TUM: `dir/depth.txt`; the
+    /// other layouts carry none), whether or not they are loaded.
+    pub fn lists_depth(self, dir: &Path) -> bool {
+        self == Self::Tum && dir.join("depth.txt").is_file()
+    }
+
+    /// Why a folder `dir` of this layout gives no depth maps, naming the file the reader looks
+    /// for (TUM: `dir/depth.txt`); the other layouts carry no depth.
+    pub fn missing_depth(self, dir: &Path) -> String {
+        match self {
+            Self::Tum => {
+                let list = dir.join("depth.txt");
+                if list.is_file() {
+                    format!("{} lists no depth maps for the frames", list.display())
+                } else {
+                    format!("{} not found", list.display())
+                }
+            }
+            Self::Euroc => format!("{} is an EuRoC folder (no depth maps)", dir.display()),
+            Self::Kitti => format!("{} is a KITTI folder (no depth maps)", dir.display()),
+            Self::Folder => format!("{} is an image folder (no depth maps)", dir.display()),
+        }
+    }
+
+    /// Why a folder `dir` of this layout gives no stereo pair, naming the folder the reader
+    /// looks for (KITTI: `dir/image_1`, EuRoC: `dir/mav0/cam1`); TUM and image folders have one
+    /// camera.
+    pub fn missing_stereo(self, dir: &Path) -> String {
+        match self {
+            Self::Tum => format!("{} is a TUM RGB-D folder (one camera)", dir.display()),
+            Self::Euroc => format!("{} not found", dir.join("mav0/cam1").display()),
+            Self::Kitti => format!(
+                "{} (or image_r) not found",
+                dir.join(kitti::KITTI_IMAGE_DIRS[0].1).display()
+            ),
+            Self::Folder => format!("{} is an image folder (one camera)", dir.display()),
+        }
+    }
+}
+
 /// Default frame rate for image folders without `timestamps.txt`: frame `k` is at `k / 30` s.
 pub const DEFAULT_FOLDER_FPS: f64 = 30.0;
 
