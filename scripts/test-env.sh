@@ -43,7 +43,7 @@ if [ -z "${DENSA_DATA:-}" ]; then
   if [ -d "$root_dir/../shared/data" ]; then
     export DENSA_DATA="$root_dir/../shared/data"
   else
-    echo "test-env: no ../shared/data beside the checkout; the dataset tests will skip (set DENSA_DATA)"
+    echo "test-env: no ../shared/data beside the checkout; the dataset tests will skip (set DENSA_DATA), or fail with DENSA_REQUIRE_DATA=1"
   fi
 fi
-echo "test-env: VK_DRIVER_FILES=${VK_DRIVER_FILES:-<unset>} ORT_DYLIB_PATH=${ORT_DYLIB_PATH:-<unset>} DENSA_DATA=${DENSA_DATA:-<unset>} DENSA_REQUIRE_GPU=${DENSA_REQUIRE_GPU:-0} DENSA_REQUIRE_ORT=${DENSA_REQUIRE_ORT:-0}"
+echo "test-env: VK_DRIVER_FILES=${VK_DRIVER_FILES:-<unset>} ORT_DYLIB_PATH=${ORT_DYLIB_PATH:-<unset>} DENSA_DATA=${DENSA_DATA:-<unset>} DENSA_REQUIRE_GPU=${DENSA_REQUIRE_GPU:-0} DENSA_REQUIRE_ORT=${DENSA_REQUIRE_ORT:-0} DENSA_REQUIRE_DATA=${DENSA_REQUIRE_DATA:-0}"

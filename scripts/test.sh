@@ -1,7 +1,10 @@
 #!/usr/bin/env bash
 # The test command: installs what the tests need (lavapipe, onnxruntime) when missing, then
 # runs the whole suite. GPU tests run on lavapipe; with DENSA_REQUIRE_GPU=1 a missing adapter
-# fails them instead of skipping. Extra arguments go to the test runner.
+# fails them instead of skipping. With DENSA_REQUIRE_ORT=1 a missing ONNX Runtime fails the
+# network tests. The dataset tests read DENSA_DATA (default ../shared/data); with
+# DENSA_REQUIRE_DATA=1 a missing dataset fails them instead of skipping (as does a DENSA_DATA
+# set explicitly). .ci/run sets all three. Extra arguments go to the test runner.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 . scripts/test-env.sh

@@ -1,7 +1,10 @@
 //! Dataset readers, preprocessing and file formats: round trips, quaternion order, the shared
-//! datasets (skipped when absent) and error reporting on bad input.
+//! datasets (skipped when absent, unless `DENSA_DATA` or `DENSA_REQUIRE_DATA=1` asks for them)
+//! and error reporting on bad input.
 //!
 //! Shared datasets live under `$DENSA_DATA` (default `../shared/data` from the crate root).
+
+mod common;
 
 use densa::Trajectory;
 use densa::geometry::{Intrinsics, Se3, So3};
@@ -22,21 +25,10 @@ use std::path::{Path, PathBuf};
 
 const SEED: u64 = 0x00de_05a0;
 
-fn data_root() -> PathBuf {
-    std::env::var_os("DENSA_DATA")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data"))
-}
-
-/// The shared dataset folder, or `None` (with a message) when it is absent.
+/// The shared dataset folder, or `None` (skipped, with a message) when it is absent and
+/// neither `DENSA_DATA` nor `DENSA_REQUIRE_DATA=1` asks for it ([`common::shared_dataset`]).
 fn shared(name: &str) -> Option<PathBuf> {
-    let p = data_root().join(name);
-    if p.is_dir() {
-        Some(p)
-    } else {
-        println!("skipping: {} not found (set DENSA_DATA)", p.display());
-        None
-    }
+    common::shared_dataset(name, name)
 }
 
 fn random_pose(rng: &mut ChaCha8Rng) -> Se3 {

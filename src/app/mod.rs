@@ -19,7 +19,7 @@ pub use dense::{
 };
 pub use pipeline::{Pipeline, PipelineOutput, PipelineStats};
 pub use run::{
-    RunError, RunResult, resolve_run_backend, run_dataset, signal_name, stop_on_signals, stop_signal,
-    write_outputs,
+    RunError, RunResult, resolve_run_backend, run_dataset, signal_name, stop_on_signals,
+    stop_signal, write_outputs,
 };
 pub use summary::{AccuracySummary, RunSummary, peak_rss_bytes};

@@ -93,16 +93,30 @@ macro_rules! assert_jacobians {
     }};
 }
 
+/// Whether `DENSA_REQUIRE_DATA=1` (as CI sets): a missing dataset then fails the data tests
+/// instead of skipping them.
+pub fn data_required() -> bool {
+    std::env::var("DENSA_REQUIRE_DATA").as_deref() == Ok("1")
+}
+
 /// Root of the shared datasets (`DENSA_DATA`, default `../shared/data`), or None with a
-/// printed reason when the default is absent. When `DENSA_DATA` is set explicitly (as CI
-/// does) a missing folder fails the test instead of skipping it.
+/// printed reason when the default is absent. When `DENSA_DATA` is set explicitly, or
+/// `DENSA_REQUIRE_DATA=1` (as CI sets), a missing folder fails the test instead of skipping it.
 pub fn data_root(test: &str) -> Option<PathBuf> {
     let explicit = std::env::var_os("DENSA_DATA").map(PathBuf::from);
     let root = explicit
         .clone()
         .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/data"));
-    if explicit.is_some() && !root.is_dir() {
-        panic!("{test}: DENSA_DATA={} is not a directory", root.display());
+    if (explicit.is_some() || data_required()) && !root.is_dir() {
+        panic!(
+            "{test}: the dataset root {} is not a directory (DENSA_DATA{})",
+            root.display(),
+            if data_required() {
+                ", DENSA_REQUIRE_DATA=1"
+            } else {
+                ""
+            }
+        );
     }
     if root.is_dir() {
         Some(root)
@@ -113,6 +127,24 @@ pub fn data_root(test: &str) -> Option<PathBuf> {
         );
         None
     }
+}
+
+/// The shared dataset `name` under [`data_root`], or None (skipped) without the data. A root
+/// that exists but lacks `name` fails the test when `DENSA_DATA` is set explicitly or
+/// `DENSA_REQUIRE_DATA=1`, and skips it otherwise.
+pub fn shared_dataset(test: &str, name: &str) -> Option<PathBuf> {
+    let dir = data_root(test)?.join(name);
+    if dir.is_dir() {
+        return Some(dir);
+    }
+    if std::env::var_os("DENSA_DATA").is_some() || data_required() {
+        panic!("{test}: dataset {} not found", dir.display());
+    }
+    println!(
+        "skipping {test}: {} not found (set DENSA_DATA)",
+        dir.display()
+    );
+    None
 }
 
 /// Whether ONNX Runtime loads; without it a test prints "skipping: …" and returns, unless
