@@ -57,6 +57,26 @@ pub struct OutputDirError {
     pub message: String,
 }
 
+/// Creates the output folder `dir` (and its parents) when missing, with an error that names
+/// the path when it exists as a file or lies under one, or cannot be created.
+pub fn create_output_dir(dir: &Path) -> Result<(), OutputDirError> {
+    let fail = |message: String| OutputDirError {
+        dir: dir.to_path_buf(),
+        message,
+    };
+    if dir.exists() && !dir.is_dir() {
+        return Err(fail("exists and is not a folder".into()));
+    }
+    std::fs::create_dir_all(dir).map_err(|e| {
+        // The first ancestor that exists but is not a folder, if any, explains ENOTDIR.
+        let file = dir.ancestors().skip(1).find(|a| a.exists() && !a.is_dir());
+        fail(match file {
+            Some(f) => format!("cannot be created: {} is a file", f.display()),
+            None => format!("cannot be created: {e}"),
+        })
+    })
+}
+
 impl StagedDir {
     /// Creates `dir` (and its parents) when missing and a fresh staging folder inside it, so
     /// that a folder that cannot hold the outputs is found before any work is done.
@@ -65,17 +85,7 @@ impl StagedDir {
             dir: dir.to_path_buf(),
             message,
         };
-        if dir.exists() && !dir.is_dir() {
-            return Err(fail("exists and is not a folder".into()));
-        }
-        if let Err(e) = std::fs::create_dir_all(dir) {
-            // The first ancestor that exists but is not a folder, if any, explains ENOTDIR.
-            let file = dir.ancestors().skip(1).find(|a| a.exists() && !a.is_dir());
-            return Err(fail(match file {
-                Some(f) => format!("cannot be created: {} is a file", f.display()),
-                None => format!("cannot be created: {e}"),
-            }));
-        }
+        create_output_dir(dir)?;
         static NEXT: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
         let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         let staging = dir.join(format!(".densa-staging-{}-{n}", std::process::id()));

@@ -483,7 +483,7 @@ fn demo(a: &DemoArgs, backend: &BackendChoice, quiet: bool) -> Result<()> {
         bail!("--ply-stride must be at least 1");
     }
     let scene = SimScene::new(&config).context("invalid demo scene")?;
-    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    densa::fsutil::create_output_dir(&a.out)?;
     if a.save_images {
         std::fs::create_dir_all(a.out.join("images"))?;
     }

@@ -150,6 +150,25 @@ fn an_unusable_output_folder_fails_before_the_run() {
     assert_eq!(std::fs::read_to_string(&file).unwrap(), "not a folder");
 }
 
+#[test]
+fn demo_names_an_unusable_output_folder() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("file");
+    std::fs::write(&file, "not a folder").unwrap();
+    let result = densa()
+        .args(["demo", "--frames", "3", "--backend", "cpu", "-q", "--out"])
+        .arg(file.join("sub"))
+        .output()
+        .unwrap();
+    let err = stderr(&result);
+    assert!(!result.status.success());
+    assert!(
+        err.contains(&format!("output folder {}", file.join("sub").display()))
+            && err.contains(&format!("{} is a file", file.display())),
+        "{err}"
+    );
+}
+
 /// A sim sequence whose frames from `fail_from` on cannot be read.
 struct FailingFrom {
     inner: densa::sim::SimDataset,
