@@ -39,11 +39,16 @@ pub fn write_atomic(
 /// folder (`DIR/.densa-staging-PID-N`), and [`StagedDir::commit`] moves them into place, the
 /// marker file (e.g. `summary.json`) removed first and moved in last. A reader that finds the
 /// marker therefore finds beside it only files of the same set. The staging folder is removed
-/// when the value is dropped, committed or not.
+/// when the value is dropped, committed or not; the folders `create` made are removed too
+/// when nothing was committed.
 #[derive(Debug)]
 pub struct StagedDir {
     dir: PathBuf,
     staging: PathBuf,
+    /// The folders [`StagedDir::create`] made (`dir` and missing parents), deepest first:
+    /// removed again, when still empty, if the set is never committed.
+    created: Vec<PathBuf>,
+    committed: bool,
 }
 
 /// Why an output folder cannot be used: `dir` exists as a file, lies under a file, or cannot
@@ -85,6 +90,11 @@ impl StagedDir {
             dir: dir.to_path_buf(),
             message,
         };
+        let created: Vec<PathBuf> = dir
+            .ancestors()
+            .take_while(|a| !a.as_os_str().is_empty() && !a.exists())
+            .map(Path::to_path_buf)
+            .collect();
         create_output_dir(dir)?;
         static NEXT: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
         let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
@@ -93,6 +103,8 @@ impl StagedDir {
         Ok(Self {
             dir: dir.to_path_buf(),
             staging,
+            created,
+            committed: false,
         })
     }
 
@@ -109,7 +121,8 @@ impl StagedDir {
     /// Moves `files` (names inside the staging folder) into `dest` (the output folder or a
     /// folder inside it, created when missing), then `marker` last; a `marker` already in
     /// `dest` is removed first.
-    pub fn commit(self, dest: &Path, files: &[&str], marker: &str) -> std::io::Result<()> {
+    pub fn commit(mut self, dest: &Path, files: &[&str], marker: &str) -> std::io::Result<()> {
+        self.committed = true;
         std::fs::create_dir_all(dest)?;
         match std::fs::remove_file(dest.join(marker)) {
             Err(e) if e.kind() != std::io::ErrorKind::NotFound => return Err(e),
@@ -126,5 +139,12 @@ impl Drop for StagedDir {
     fn drop(&mut self) {
         // Best effort: after a commit the folder is empty, after a failure its files are useless.
         let _ = std::fs::remove_dir_all(&self.staging);
+        if !self.committed {
+            // A set never committed leaves no folder it made behind (`remove_dir` keeps any
+            // that is not empty).
+            for dir in &self.created {
+                let _ = std::fs::remove_dir(dir);
+            }
+        }
     }
 }
