@@ -310,24 +310,162 @@ fn stereo_without_a_rig_is_an_error() {
     assert!(err.to_string().contains("stereo"), "{err}");
 }
 
+/// The scores of the run in `out` and of two broken trackers on the same frames, against the
+/// dataset's ground truth with the run's alignment: `frozen` holds the true first pose for
+/// every frame (a tracker that never moves), `stalled` follows the truth for the first quarter
+/// of the frames (at least one) and then holds (a tracker that stops). A test on moving data must pass for
+/// the run and fail for both.
+struct BrokenTrackers {
+    run: densa::eval::EvalReport,
+    frozen: densa::eval::EvalReport,
+    stalled: densa::eval::EvalReport,
+    /// The distance of the run's last matched position from the truth's after the alignment,
+    /// metres.
+    final_error: f64,
+    /// The same for the stalled tracker.
+    stalled_final_error: f64,
+}
+
+fn broken_trackers(
+    dir: &std::path::Path,
+    format: densa::io::DatasetFormat,
+    config: &SlamConfig,
+    out: &std::path::Path,
+    alignment: densa::eval::Alignment,
+) -> BrokenTrackers {
+    use densa::eval::{EvalOptions, associate, evaluate, matched_poses};
+    use densa::trajectory::Trajectory;
+    let probe = densa::io::open_dataset(dir, format, &Default::default()).unwrap();
+    let (w, h) = probe.image_size();
+    let ds = densa::io::open_dataset(dir, format, &config.input.load_options(w, h)).unwrap();
+    let gt = ds.ground_truth().expect("ground truth").clone();
+    let est = Trajectory::read_tum(&out.join("trajectory.tum")).unwrap();
+    let opts = EvalOptions {
+        alignment,
+        ..EvalOptions::default()
+    };
+    let pairs = associate(&gt, &est, opts.max_diff_secs, opts.offset_secs);
+    let (truth, est_matched) = matched_poses(&gt, &est, &pairs).unwrap();
+    let stamps: Vec<f64> = pairs.iter().map(|&(_, j)| est.stamps_secs[j]).collect();
+    let held = |k: usize| {
+        let mut t = Trajectory::new();
+        for (n, &stamp) in stamps.iter().enumerate() {
+            t.push(stamp, truth[n.min(k)]);
+        }
+        t
+    };
+    let stall = (stamps.len() / 4).max(1);
+    let run = evaluate(&gt, &est, &opts).unwrap();
+    // The broken trackers are in the truth's own frame: no alignment (which a constant or
+    // collinear trajectory would make degenerate) except the frozen one's best position, the
+    // truth's centroid, which any alignment could reach.
+    let unaligned = EvalOptions {
+        alignment: densa::eval::Alignment::None,
+        ..opts
+    };
+    let mut frozen = evaluate(&gt, &held(0), &unaligned).unwrap();
+    let centroid = truth.iter().map(|p| p.translation).sum::<glam::DVec3>() / truth.len() as f64;
+    frozen.ate.rmse = (truth
+        .iter()
+        .map(|p| (p.translation - centroid).length_squared())
+        .sum::<f64>()
+        / truth.len() as f64)
+        .sqrt();
+    let stalled_traj = held(stall);
+    let stalled = evaluate(&gt, &stalled_traj, &unaligned).unwrap();
+    let final_error = |report: &densa::eval::EvalReport, last: densa::geometry::Se3| {
+        let sim = densa::geometry::Sim3::from_storage(report.ref_from_est);
+        (sim.act_pose(&last).translation - truth.last().unwrap().translation).length()
+    };
+    BrokenTrackers {
+        final_error: final_error(&run, *est_matched.last().unwrap()),
+        stalled_final_error: final_error(&stalled, *stalled_traj.world_from_cam.last().unwrap()),
+        run,
+        frozen,
+        stalled,
+    }
+}
+
+impl BrokenTrackers {
+    fn print(&self, name: &str) {
+        let row = |what: &str, r: &densa::eval::EvalReport| {
+            println!(
+                "{name} {what}: ATE {:.4} m, rotation {:.3} deg, RPE {:.4} m",
+                r.ate.rmse, r.rotation_rmse_deg_orientation_aligned, r.rpe_trans.rmse
+            )
+        };
+        row("run", &self.run);
+        row("frozen", &self.frozen);
+        row("stalled", &self.stalled);
+        println!(
+            "{name} final position error: run {:.4} m, stalled {:.4} m",
+            self.final_error, self.stalled_final_error
+        );
+    }
+
+    /// The run's orientation-aligned rotation error is below `fraction` of both broken
+    /// trackers'.
+    fn assert_rotation_beats(&self, fraction: f64) {
+        let bound = fraction
+            * self
+                .frozen
+                .rotation_rmse_deg_orientation_aligned
+                .min(self.stalled.rotation_rmse_deg_orientation_aligned);
+        let got = self.run.rotation_rmse_deg_orientation_aligned;
+        assert!(
+            got < bound,
+            "rotation {got} deg, broken trackers' bound {bound} deg"
+        );
+    }
+
+    /// The run's ATE is below `fraction` of both broken trackers'.
+    fn assert_ate_beats(&self, fraction: f64) {
+        let bound = fraction * self.frozen.ate.rmse.min(self.stalled.ate.rmse);
+        let got = self.run.ate.rmse;
+        assert!(got < bound, "ATE {got} m, broken trackers' bound {bound} m");
+    }
+
+    /// The run ends nearer the truth than `fraction` of the stalled tracker's distance.
+    fn assert_final_beats(&self, fraction: f64) {
+        let bound = fraction * self.stalled_final_error;
+        let got = self.final_error;
+        assert!(
+            got < bound,
+            "final position {got} m off, stalled tracker's bound {bound} m"
+        );
+    }
+}
+
 /// A CPU run of `mode` on the shared dataset `sub` (under `DENSA_DATA`) with `config`, its
-/// input options applied as `densa run` applies them; None (skipped) without the data.
+/// input options applied as `densa run` applies them, and the scores of broken trackers on
+/// its frames; None (skipped) without the data.
 fn shared_run(
     test: &str,
     sub: &str,
     format: densa::io::DatasetFormat,
     mode: SlamMode,
     config: SlamConfig,
-) -> Option<(densa::app::DenseRunSummary, tempfile::TempDir)> {
+) -> Option<(
+    densa::app::DenseRunSummary,
+    tempfile::TempDir,
+    BrokenTrackers,
+)> {
     let dir = common::data_root(test)?.join(sub);
     let probe = densa::io::open_dataset(&dir, format, &Default::default()).unwrap();
     let (w, h) = probe.image_size();
     let ds = densa::io::open_dataset(&dir, format, &config.input.load_options(w, h)).unwrap();
     let out = tempfile::tempdir().unwrap();
-    let options = common::run_options(mode, config, out.path(), "cpu");
+    let options = common::run_options(mode, config.clone(), out.path(), "cpu");
     let (s, _) = run_dense(ds.as_ref(), &options, |_| {}).unwrap();
     println!("{}", s.to_table());
-    Some((s, out))
+    let alignment = if mode == SlamMode::Mono {
+        densa::eval::Alignment::Sim3
+    } else {
+        densa::eval::Alignment::Se3
+    };
+    let broken = broken_trackers(&dir, format, &config, out.path(), alignment);
+    broken.print(test);
+    Some((s, out, broken))
 }
 
 /// The TUM preset at `--stride 1` on the first `frames` frames.
@@ -340,7 +478,7 @@ fn tum_config(frames: usize) -> SlamConfig {
 
 #[test]
 fn tum_rgbd_short_window() {
-    let Some((s, _)) = shared_run(
+    let Some((s, _, broken)) = shared_run(
         "tum_rgbd_short_window",
         "tum_rgbd_fr1_rpy",
         densa::io::DatasetFormat::Tum,
@@ -358,13 +496,17 @@ fn tum_rgbd_short_window() {
         "TUM RPE {} m",
         a.rpe_trans_rmse_m
     );
+    // The window mostly rotates: a tracker that never moves scores a lower ATE than the run,
+    // so the rotation and the end point are what tell them apart.
+    broken.assert_rotation_beats(0.3);
+    broken.assert_final_beats(0.7);
 }
 
 /// Mono on the same window (Sim3). Measured: 4.5 mm, 0.76° (orientation-aligned); the
 /// camera mostly rotates here, so the rotation error is what a failed tracker would show.
 #[test]
 fn tum_mono_short_window() {
-    let Some((s, _)) = shared_run(
+    let Some((s, _, broken)) = shared_run(
         "tum_mono_short_window",
         "tum_rgbd_fr1_rpy",
         densa::io::DatasetFormat::Tum,
@@ -383,15 +525,19 @@ fn tum_mono_short_window() {
         "TUM mono rotation {} deg",
         a.rotation_rmse_deg_orientation_aligned
     );
+    broken.assert_rotation_beats(0.3);
+    broken.assert_ate_beats(0.7);
+    broken.assert_final_beats(0.5);
 }
 
 /// The EuRoC drone sits still: the estimate must not drift (2 cm), and its orientation must
-/// stay put too.
+/// stay put too. A no-drift check only: a tracker that never moves passes it as well (it
+/// scores about the same ATE and rotation here), so it is no evidence of tracking.
 #[test]
 fn euroc_static_stereo_does_not_drift() {
     let mut config = SlamConfig::euroc();
     config.input.max_frames = Some(20);
-    let Some((s, out)) = shared_run(
+    let Some((s, out, _)) = shared_run(
         "euroc_static_stereo_does_not_drift",
         "euroc_v1_01_easy_micro",
         densa::io::DatasetFormat::Euroc,
@@ -426,7 +572,7 @@ fn euroc_static_stereo_does_not_drift() {
 fn kitti_first_frames_from_rest() {
     let mut config = SlamConfig::kitti();
     config.input.max_frames = Some(3);
-    let Some((s, _)) = shared_run(
+    let Some((s, _, broken)) = shared_run(
         "kitti_first_frames_from_rest",
         "kitti_odometry_snippet/KITTI_sequence_2",
         densa::io::DatasetFormat::Kitti,
@@ -443,6 +589,9 @@ fn kitti_first_frames_from_rest() {
         "KITTI RPE {} m",
         a.rpe_trans_rmse_m
     );
+    broken.assert_ate_beats(0.3);
+    broken.assert_rotation_beats(0.3);
+    broken.assert_final_beats(0.3);
 }
 
 /// Memory stays bounded: with a keyframe buffer of 3, a sequence 10x longer adds only the
