@@ -589,12 +589,7 @@ fn run(a: &RunArgs, backend: &BackendChoice, quiet: bool) -> Result<()> {
     let mode: SlamMode = a.mode.parse()?;
     let preset = match &a.preset {
         Some(p) => Preset::from_name(p)?,
-        None => match format {
-            densa::io::DatasetFormat::Tum => Preset::Tum,
-            densa::io::DatasetFormat::Euroc => Preset::Euroc,
-            densa::io::DatasetFormat::Kitti => Preset::Kitti,
-            densa::io::DatasetFormat::Folder => Preset::Droid,
-        },
+        None => Preset::for_format(format),
     };
     let mut config = match &a.config {
         Some(path) => SlamConfig::from_toml_file(path, preset)?,

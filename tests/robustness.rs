@@ -7,7 +7,6 @@
 mod common;
 
 use densa::app::run_dense;
-use densa::io::{Dataset, DatasetError, Frame, StereoRig};
 use densa::slam::SlamMode;
 use std::path::Path;
 use std::process::{Command, Output, Stdio};
@@ -169,47 +168,6 @@ fn demo_names_an_unusable_output_folder() {
     );
 }
 
-/// A sim sequence whose frames from `fail_from` on cannot be read.
-struct FailingFrom {
-    inner: densa::sim::SimDataset,
-    fail_from: usize,
-}
-
-impl Dataset for FailingFrom {
-    fn name(&self) -> &str {
-        "failing"
-    }
-    fn len(&self) -> usize {
-        self.inner.len()
-    }
-    fn intrinsics(&self) -> densa::geometry::Intrinsics {
-        self.inner.intrinsics()
-    }
-    fn image_size(&self) -> (u32, u32) {
-        self.inner.image_size()
-    }
-    fn stereo(&self) -> Option<StereoRig> {
-        self.inner.stereo()
-    }
-    fn has_depth(&self) -> bool {
-        self.inner.has_depth()
-    }
-    fn timestamp_secs(&self, i: usize) -> Result<f64, DatasetError> {
-        self.inner.timestamp_secs(i)
-    }
-    fn frame(&self, i: usize) -> Result<Frame, DatasetError> {
-        if i >= self.fail_from {
-            return Err(DatasetError::Options {
-                message: format!("frame {i} is unreadable"),
-            });
-        }
-        self.inner.frame(i)
-    }
-    fn ground_truth(&self) -> Option<&densa::Trajectory> {
-        self.inner.ground_truth()
-    }
-}
-
 fn sim(frames: usize) -> densa::sim::SimDataset {
     common::sim_dataset(
         densa::sim::SimConfig {
@@ -233,9 +191,9 @@ fn a_partial_run_never_replaces_a_complete_one() {
     let before = std::fs::read(out.join("trajectory.tum")).unwrap();
 
     // A run that fails at frame 3 goes beside the complete one.
-    let failing = FailingFrom {
+    let failing = common::FailingDataset {
         inner: sim(6),
-        fail_from: 3,
+        fail_at: 3,
     };
     let (partial, _) = run_dense(&failing, &options, |_| {}).unwrap();
     assert!(partial.partial);
@@ -256,9 +214,9 @@ fn a_partial_run_never_replaces_a_complete_one() {
     let fresh = dir.path().join("fresh");
     let options = common::run_options(SlamMode::Rgbd, common::sim_slam_config(), &fresh, "cpu");
     for fail_from in [4, 2] {
-        let failing = FailingFrom {
+        let failing = common::FailingDataset {
             inner: sim(6),
-            fail_from,
+            fail_at: fail_from,
         };
         let (s, _) = run_dense(&failing, &options, |_| {}).unwrap();
         assert_eq!(s.out_dir, fresh);

@@ -670,53 +670,11 @@ fn keyframe_memory_is_bounded_with(edges: densa::config::FrontendEdges) {
     );
 }
 
-/// A dataset whose frames from `fail_at` on cannot be read (a truncated file, say).
-struct FailingDataset {
-    inner: SimDataset,
-    fail_at: usize,
-}
-
-impl Dataset for FailingDataset {
-    fn name(&self) -> &str {
-        "failing-sim"
-    }
-    fn len(&self) -> usize {
-        self.inner.len()
-    }
-    fn intrinsics(&self) -> densa::geometry::Intrinsics {
-        self.inner.intrinsics()
-    }
-    fn image_size(&self) -> (u32, u32) {
-        self.inner.image_size()
-    }
-    fn stereo(&self) -> Option<densa::io::StereoRig> {
-        self.inner.stereo()
-    }
-    fn has_depth(&self) -> bool {
-        true
-    }
-    fn timestamp_secs(&self, i: usize) -> Result<f64, densa::io::DatasetError> {
-        self.inner.timestamp_secs(i)
-    }
-    fn frame(&self, i: usize) -> Result<densa::io::Frame, densa::io::DatasetError> {
-        if i >= self.fail_at {
-            return Err(densa::io::DatasetError::Missing {
-                path: format!("frame_{i:06}.png").into(),
-                what: "image".into(),
-            });
-        }
-        self.inner.frame(i)
-    }
-    fn ground_truth(&self) -> Option<&densa::Trajectory> {
-        self.inner.ground_truth()
-    }
-}
-
 /// A run that fails midway keeps what it computed: every output is written, the trajectory
 /// covers the frames before the failure, and the summary says partial and why.
 #[test]
 fn a_failure_midway_leaves_a_partial_trajectory() {
-    let ds = FailingDataset {
+    let ds = common::FailingDataset {
         inner: common::sim_dataset(
             SimConfig {
                 width: 160,

@@ -53,11 +53,12 @@ impl Backend {
             } else {
                 Vec::new()
             };
+            let (cached_edges, cached_bytes) = rounds.cache_size();
             tracing::debug!(
                 keyframes = n - first_active,
                 proximity_edges = proximity.len(),
-                cached_edges = rounds.cache_size().0,
-                cached_bytes = rounds.cache_size().1,
+                cached_edges,
+                cached_bytes,
                 "global pass"
             );
             self.proximity_edges = proximity.len();

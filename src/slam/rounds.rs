@@ -282,11 +282,6 @@ impl Rounds {
         }
     }
 
-    /// The BA settings of a round (`[ba]`).
-    pub fn ba_config(&self, setup: &Setup) -> BaConfig {
-        setup.config.ba.clone()
-    }
-
     /// Update rounds of a BA over the keyframes `kfs` (slot `a` is keyframe `kfs[a]`; stereo
     /// right images take slots `m + a`) with the slot-indexed `edges` (distinct); `fixed[a]`
     /// holds slot `a`'s pose. Each round reprojects every edge, runs the operator and one BA
@@ -358,7 +353,7 @@ impl Rounds {
         } else {
             None
         };
-        let ba_config = self.ba_config(setup);
+        let ba_config = &setup.config.ba;
         let keys: Vec<EdgeKey> = edges
             .iter()
             .map(|e| EdgeKey {
@@ -516,7 +511,7 @@ impl Rounds {
                 sensor: sensor.clone(),
                 right_from_left: setup.rig,
             };
-            let report = self.solve_ba(&mut problem, &ba_config)?;
+            let report = self.solve_ba(&mut problem, ba_config)?;
             if !report.status.is_ok() {
                 tracing::warn!(status = ?report.status, "window BA failed; keeping the last estimate");
             }

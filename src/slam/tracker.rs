@@ -194,7 +194,7 @@ impl Tracker {
         let mut tracked = 0.0;
         let ba_config = BaConfig {
             iterations: setup.tuning.track_ba_iters,
-            ..rounds.ba_config(setup)
+            ..setup.config.ba.clone()
         };
         // Outputs are reused between this call's rounds only, never carried into the refill's
         // re-tracking of the same frame (docs/experiments.md).

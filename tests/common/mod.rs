@@ -198,3 +198,47 @@ pub fn run_options(
         prior: None,
     }
 }
+
+/// A dataset whose frames from `fail_at` on cannot be read (a truncated file, say).
+pub struct FailingDataset {
+    /// The sequence.
+    pub inner: densa::sim::SimDataset,
+    /// The first frame that cannot be read.
+    pub fail_at: usize,
+}
+
+impl densa::io::Dataset for FailingDataset {
+    fn name(&self) -> &str {
+        "failing-sim"
+    }
+    fn len(&self) -> usize {
+        self.inner.len()
+    }
+    fn intrinsics(&self) -> densa::geometry::Intrinsics {
+        self.inner.intrinsics()
+    }
+    fn image_size(&self) -> (u32, u32) {
+        self.inner.image_size()
+    }
+    fn stereo(&self) -> Option<densa::io::StereoRig> {
+        self.inner.stereo()
+    }
+    fn has_depth(&self) -> bool {
+        self.inner.has_depth()
+    }
+    fn timestamp_secs(&self, i: usize) -> Result<f64, densa::io::DatasetError> {
+        self.inner.timestamp_secs(i)
+    }
+    fn frame(&self, i: usize) -> Result<densa::io::Frame, densa::io::DatasetError> {
+        if i >= self.fail_at {
+            return Err(densa::io::DatasetError::Missing {
+                path: format!("frame_{i:06}.png").into(),
+                what: "image".into(),
+            });
+        }
+        self.inner.frame(i)
+    }
+    fn ground_truth(&self) -> Option<&densa::Trajectory> {
+        self.inner.ground_truth()
+    }
+}
