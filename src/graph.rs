@@ -22,6 +22,11 @@
 //!   accepted while `d ≤ thresh` (and `d ≤ max_distance`), in both directions. Every existing
 //!   or accepted pair `(i, j)` suppresses the candidates `(i + di, j + dj)` with
 //!   `|di| + |dj| ≤ max(min(|i − j| − 2, nms), 0)` (non-maximum suppression).
+//! - Revisits ([`ProximityParams::revisit_factor`] `= ρ`, off in DROID's rule): a candidate
+//!   `(i, j)`, `j < i`, is kept only when the camera went farther from `j` in between and
+//!   came back: `max_{j<k<i} d(j, k) ≥ ρ · d(i, j)`. Forward motion moves steadily away
+//!   (`d(j, k)` grows with `k`), so it adds no such edge; a camera going back and forth over
+//!   a scene does.
 //! - Budget: when `max_factors` is given and the active edges plus the new ones exceed it, the
 //!   oldest active edges (highest age, ties by `(ii, jj)`) retire to the inactive store so that
 //!   `max_factors − new` remain.
@@ -120,6 +125,11 @@ pub struct ProximityParams {
     pub retire_oldest: bool,
     /// Add the stereo self-edges `(i, i)`.
     pub stereo: bool,
+    /// Candidates are at least this many keyframes apart (in any case more than
+    /// `radius + 1`, DROID's rule, which 0 keeps).
+    pub min_gap: usize,
+    /// Keep only revisits (module docs) with this factor; `None`: every candidate.
+    pub revisit_factor: Option<f64>,
 }
 
 impl ProximityParams {
@@ -144,6 +154,8 @@ impl ProximityParams {
             max_factors: None,
             retire_oldest: false,
             stereo: false,
+            min_gap: 0,
+            revisit_factor: None,
         }
     }
 }
@@ -484,11 +496,29 @@ impl<P: Default> FactorGraph<P> {
         }
         // Candidates: i − j > radius + 1 (nearer pairs are the neighbourhood above).
         let mut cands: Vec<(f64, usize, usize)> = Vec::new();
+        // With the revisit rule, `excursion[j - t1][i - j]` = max over j < k < i of d(j, k).
+        let excursion: Vec<Vec<f64>> = match params.revisit_factor {
+            None => Vec::new(),
+            Some(_) => (t1..t_end)
+                .map(|j| {
+                    let mut run = vec![0.0f64; t_end - j];
+                    for k in j + 1..t_end.saturating_sub(1) {
+                        let d = distance(j, k);
+                        let d = if d.is_finite() { d } else { f64::INFINITY };
+                        run[k + 1 - j] = run[k - j].max(d);
+                    }
+                    run
+                })
+                .collect(),
+        };
         for i in t0..t_end {
             for j in t1..t_end {
-                if j + radius + 1 < i && !suppressed[cell(i, j)] {
+                if j + radius + 1 < i && i - j >= params.min_gap && !suppressed[cell(i, j)] {
                     let d = distance(i, j);
-                    if d.is_finite() && d <= params.max_distance_px {
+                    let revisit = params
+                        .revisit_factor
+                        .is_none_or(|rho| excursion[j - t1][i - j] >= rho * d);
+                    if d.is_finite() && d <= params.max_distance_px && revisit {
                         cands.push((d, i, j));
                     }
                 }

@@ -778,6 +778,14 @@ fn batch(a: &BatchArgs, backend: &BackendChoice, quiet: bool) -> Result<()> {
     if worse > 0 {
         out!("{worse} jobs worse than the baseline (marked in report.md)");
     }
+    let broken = report.out_of_bounds();
+    if broken > 0 {
+        bail!(
+            "{broken} of {} jobs out of their bounds (see {})",
+            report.jobs.len(),
+            report.dir.join("report.md").display()
+        );
+    }
     let failed = report.failures();
     if failed > 0 {
         bail!(

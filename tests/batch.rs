@@ -322,3 +322,55 @@ fn still_camera_ate_by_hand() {
     assert!((ate - 1.5).abs() < 1e-12, "{ate}");
     assert_eq!(still_camera_ate(&truth, &[5.0]), None);
 }
+
+/// `align` rescores a job with the named alignment (a Sim3 fit is never worse than the SE3
+/// fit of the same trajectory), is recorded in the report, and is checked like every key.
+#[test]
+fn align_rescores_the_job() {
+    let Some(data) = common::data_root("align_rescores_the_job") else {
+        return;
+    };
+    let tmp = tempfile::tempdir().unwrap();
+    let job = |name: &str, align: &str| {
+        format!(
+            "[[job]]\nname = \"{name}\"\npath = \"${{DENSA_DATA}}/tum_rgbd_fr1_rpy\"\n\
+             format = \"tum\"\nmode = \"rgbd\"\nstride = 1\nmax_frames = 8\n{align}\n"
+        )
+    };
+    let suite = tmp.path().join("suite.toml");
+    std::fs::write(&suite, job("se3", "") + &job("sim3", "align = \"sim3\"")).unwrap();
+    let out = tmp.path().join("out");
+    let o = densa(
+        &[
+            "batch",
+            suite.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ],
+        &data,
+    );
+    assert!(o.status.success(), "{}", text(&o));
+    let r = results(&out);
+    let (se3, sim3) = (&r.jobs[0], &r.jobs[1]);
+    assert_eq!(se3.alignment.as_deref(), Some("se3"), "{se3:?}");
+    assert_eq!(sim3.alignment.as_deref(), Some("sim3"), "{sim3:?}");
+    let (a, b) = (se3.ate_m.unwrap(), sim3.ate_m.unwrap());
+    assert!(b <= a + 1e-9 && b > 0.0, "sim3 {b} against se3 {a}");
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(md.contains("(sim3)"), "{md}");
+
+    let bad = tmp.path().join("bad.toml");
+    std::fs::write(&bad, job("x", "align = \"sim4\"")).unwrap();
+    let o = densa(
+        &[
+            "batch",
+            bad.to_str().unwrap(),
+            "--out",
+            tmp.path().join("o2").to_str().unwrap(),
+        ],
+        &data,
+    );
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("`align`") && err.contains("sim4"), "{err}");
+}

@@ -476,6 +476,14 @@ pub struct BackendConfig {
     /// Default false, chosen on TUM fr1/rpy rgbd and mono and on the KITTI snippet in stereo
     /// (`densa run`; figures in `docs/defaults.md`); DROID-SLAM adds them (`droid_backend.py`).
     pub proximity: bool,
+    /// Proximity edges join keyframes at least this many keyframes apart (and more than
+    /// `radius + 1`, DROID's rule, which 0 keeps): nearer pairs of a forward motion are
+    /// left to the frontend's window. Default 0.
+    pub min_gap: usize,
+    /// Keep only the proximity edges of revisits: pairs `(i, j)` the camera went farther
+    /// from in between, by this factor of their own frame distance ([`crate::graph`]); unset
+    /// keeps DROID's every candidate. Default unset.
+    pub revisit_factor: Option<f64>,
     /// Keyframes between the periodic global passes during a run (each over the keyframes
     /// still in the buffer, like the final one); 0 runs the backend at the end only, as
     /// `demo.py` does. Default unset: half of `video.buffer` ([`BackendConfig::period`]), so
@@ -491,6 +499,8 @@ impl Default for BackendConfig {
             nms: 3,
             max_factors_per_keyframe: 16,
             proximity: false,
+            min_gap: 0,
+            revisit_factor: None,
             every: None,
         }
     }
@@ -800,6 +810,9 @@ impl SlamConfig {
         check_min("frontend.max_factors", f.max_factors, 1)?;
         let b = &self.backend;
         check_positive("backend.thresh_px", b.thresh_px)?;
+        if let Some(rho) = b.revisit_factor {
+            check_positive("backend.revisit_factor", rho)?;
+        }
         check_min(
             "backend.max_factors_per_keyframe",
             b.max_factors_per_keyframe,

@@ -126,6 +126,8 @@ pub(crate) fn proximity_pairs(
     let mut params = crate::graph::ProximityParams::new(start, start, end, radius, nms, thresh_px);
     params.max_distance_px = setup.config.graph.max_distance_px;
     params.max_factors = Some(budget);
+    params.min_gap = setup.config.backend.min_gap;
+    params.revisit_factor = setup.config.backend.revisit_factor;
     let distance = |i: usize, j: usize| video.frame_distance(setup, i, j);
     graph
         .add_proximity_factors(&params, &distance)

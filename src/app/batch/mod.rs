@@ -293,7 +293,14 @@ pub fn run_batch(
         return Err(e);
     }
     let names: Vec<String> = suite.jobs.iter().map(|j| j.name.clone()).collect();
-    let report = collect(&out, Some(&names), baseline)?;
+    let mut report = collect(&out, Some(&names), baseline)?;
+    let bounds: Vec<(String, suite::Bounds)> = suite
+        .jobs
+        .iter()
+        .zip(&suite.bounds)
+        .map(|(j, b)| (j.name.clone(), b.clone()))
+        .collect();
+    report::check_bounds(&mut report.jobs, &bounds);
     write_reports(&report)?;
     Ok(BatchOutcome {
         report,

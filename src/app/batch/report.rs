@@ -101,6 +101,10 @@ pub struct JobResult {
     pub peak_rss_mib: Option<f64>,
     /// Still-camera ATE of the same ground-truth poses, metres.
     pub still_ate_m: Option<f64>,
+    /// The suite's bounds this job broke ([`check_bounds`]); empty when it met them or had
+    /// none.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub out_of_bounds: Vec<String>,
 }
 
 /// Per-mode aggregate over the jobs with an ATE.
@@ -173,6 +177,55 @@ impl BatchReport {
     /// Jobs marked worse than the baseline.
     pub fn worse(&self) -> usize {
         self.deltas.iter().filter(|d| d.worse).count()
+    }
+
+    /// Jobs that broke one of their bounds.
+    pub fn out_of_bounds(&self) -> usize {
+        self.jobs
+            .iter()
+            .filter(|j| !j.out_of_bounds.is_empty())
+            .count()
+    }
+}
+
+/// Checks each job against its bounds (matched by name; jobs without bounds are not checked):
+/// a job breaks them when it did not end ok, lost frames, has no figure a bound needs, or
+/// exceeds a bound. Fills [`JobResult::out_of_bounds`].
+pub fn check_bounds(jobs: &mut [JobResult], bounds: &[(String, super::suite::Bounds)]) {
+    for j in jobs.iter_mut() {
+        let Some((_, b)) = bounds.iter().find(|(n, b)| *n == j.name && !b.is_empty()) else {
+            continue;
+        };
+        let mut broken = Vec::new();
+        if j.status != JobStatus::Ok {
+            broken.push(format!("status {}", j.status.as_str()));
+        }
+        if j.tracked_frames.is_none() || j.tracked_frames != j.frames {
+            broken.push(format!(
+                "tracked {} of {} frames",
+                opt(j.tracked_frames),
+                opt(j.frames)
+            ));
+        }
+        let mut check =
+            |what: &str, value: Option<f64>, max: Option<f64>, scale: f64, unit: &str| {
+                if let Some(max) = max {
+                    match value {
+                        Some(v) if v <= max => {}
+                        Some(v) => broken.push(format!(
+                            "{what} {:.2}{unit} > {:.2}{unit}",
+                            v * scale,
+                            max * scale
+                        )),
+                        None => broken.push(format!("no {what}")),
+                    }
+                }
+            };
+        check("ATE", j.ate_m, b.max_ate_m, 1e3, " mm");
+        check("rotation", j.rotation_deg, b.max_rotation_deg, 1.0, "°");
+        let ratio = j.ate_m.zip(j.still_ate_m).map(|(a, s)| a / s.max(1e-12));
+        check("ATE / still-camera ATE", ratio, b.max_still_ratio, 1.0, "");
+        j.out_of_bounds = broken;
     }
 }
 
@@ -284,6 +337,7 @@ pub fn job_result(folder: &Path, spec: &JobSpec) -> JobResult {
         fps: None,
         peak_rss_mib: None,
         still_ate_m: None,
+        out_of_bounds: Vec::new(),
     };
     let summary = match read_summary(folder) {
         Ok(s) => s,
@@ -316,8 +370,55 @@ pub fn job_result(folder: &Path, spec: &JobSpec) -> JobResult {
                 .to_string(),
         );
     }
+    if let Some(align) = spec.align.as_deref()
+        && r.alignment.as_deref() != Some(align)
+    {
+        rescore(folder, spec, align, &mut r);
+    }
     r.still_ate_m = still_ate_of(folder, spec);
     r
+}
+
+/// Scores the job's `trajectory.tum` again with the job's own alignment (`align`), in place
+/// of the run's; without ground truth or a trajectory the accuracy is cleared and the job
+/// marked failed with the reason.
+fn rescore(folder: &Path, spec: &JobSpec, align: &str, r: &mut JobResult) {
+    let alignment = if align == "sim3" {
+        crate::eval::Alignment::Sim3
+    } else {
+        crate::eval::Alignment::Se3
+    };
+    let scored = (|| -> Result<crate::eval::EvalReport, String> {
+        let format = spec.dataset_format().map_err(|e| e.to_string())?;
+        let dataset =
+            crate::io::open_dataset(&spec.path, format, &crate::io::LoadOptions::default())
+                .map_err(|e| e.to_string())?;
+        let gt = dataset
+            .ground_truth()
+            .ok_or_else(|| format!("{} has no ground truth", spec.path.display()))?;
+        let file = folder.join("trajectory.tum");
+        let est = Trajectory::read_tum(&file).map_err(|e| format!("{}: {e}", file.display()))?;
+        let opts = crate::eval::EvalOptions {
+            alignment,
+            ..crate::eval::EvalOptions::default()
+        };
+        crate::eval::evaluate(gt, &est, &opts).map_err(|e| e.to_string())
+    })();
+    match scored {
+        Ok(e) => {
+            r.alignment = Some(align.to_string());
+            r.ate_m = Some(e.ate.rmse);
+            r.rotation_deg = Some(e.rotation_rmse_deg_orientation_aligned);
+            r.rpe_m = Some(e.rpe_trans.rmse);
+        }
+        Err(e) => {
+            r.ate_m = None;
+            r.rotation_deg = None;
+            r.rpe_m = None;
+            r.status = JobStatus::Failed;
+            r.error = Some(format!("scoring with {align}: {e}"));
+        }
+    }
 }
 
 fn read_summary(folder: &Path) -> Result<serde_json::Value, String> {
@@ -566,6 +667,12 @@ pub fn to_markdown(report: &BatchReport) -> String {
             worst
         );
     }
+    if report.out_of_bounds() > 0 {
+        s += "\n## Out of bounds\n\n";
+        for j in report.jobs.iter().filter(|j| !j.out_of_bounds.is_empty()) {
+            let _ = writeln!(s, "- {}: {}", cell(&j.name), j.out_of_bounds.join("; "));
+        }
+    }
     if let Some(base) = &report.baseline {
         let _ = writeln!(
             s,
@@ -645,7 +752,44 @@ mod tests {
             fps: Some(10.0),
             peak_rss_mib: Some(100.0),
             still_ate_m: Some(0.04),
+            out_of_bounds: Vec::new(),
         }
+    }
+
+    #[test]
+    fn bounds_catch_a_frozen_estimate_and_lost_frames() {
+        use crate::app::batch::suite::Bounds;
+        let bounds = Bounds {
+            max_ate_m: Some(0.015),
+            max_rotation_deg: Some(1.5),
+            max_still_ratio: Some(0.5),
+        };
+        let mut frozen = row("frozen", 0.04, 0.5);
+        let mut lost = row("lost", 0.01, 0.5);
+        lost.tracked_frames = Some(7);
+        let mut good = row("good", 0.01, 0.5);
+        let mut free = row("free", 1.0, 90.0);
+        let named = |n: &str| (n.to_string(), bounds.clone());
+        let all = [named("frozen"), named("lost"), named("good")];
+        let mut jobs = [frozen.clone(), lost.clone(), good.clone(), free.clone()];
+        check_bounds(&mut jobs, &all);
+        [frozen, lost, good, free] = jobs;
+        assert_eq!(frozen.out_of_bounds.len(), 2, "{:?}", frozen.out_of_bounds);
+        assert!(frozen.out_of_bounds[1].starts_with("ATE / still-camera ATE 1.00"));
+        assert_eq!(lost.out_of_bounds, ["tracked 7 of 10 frames"]);
+        assert!(good.out_of_bounds.is_empty());
+        assert!(free.out_of_bounds.is_empty(), "no bounds, not checked");
+        let report = BatchReport {
+            dir: PathBuf::new(),
+            jobs: vec![frozen, lost, good, free],
+            modes: Vec::new(),
+            baseline: None,
+            deltas: Vec::new(),
+        };
+        assert_eq!(report.out_of_bounds(), 2);
+        assert!(
+            to_markdown(&report).contains("## Out of bounds\n\n- frozen: ATE 40.00 mm > 15.00 mm")
+        );
     }
 
     #[test]

@@ -12,7 +12,15 @@
 //! stride = 1                               # optional: --stride
 //! max_frames = 20                          # optional: --max-frames
 //! depth_model = "simulated"                # optional, prior mode only: --depth-model
+//! align = "sim3"                           # optional: the report's ATE alignment (se3 or
+//!                                          # sim3; default: sim3 for mono, se3 otherwise)
+//! max_ate_m = 0.03                         # optional bounds ([`Bounds`]): ATE, metres,
+//! max_rotation_deg = 2.0                   # rotation error, degrees,
+//! max_still_ratio = 0.5                    # ATE over the still-camera ATE
 //! ```
+//!
+//! Bounds are checked after the run, not part of it: a job that breaks one is reported with
+//! what it broke, and the batch fails ([`crate::app::batch::report::check_bounds`]).
 //!
 //! Paths: `${DENSA_DATA}` expands to that environment variable (default `../shared/data`
 //! relative to the current directory); a path still relative after that resolves against the
@@ -34,7 +42,7 @@ use sha2::{Digest, Sha256};
 use std::path::{Path, PathBuf};
 
 /// The keys a `[[job]]` table may have.
-pub const JOB_KEYS: [&str; 10] = [
+pub const JOB_KEYS: [&str; 14] = [
     "name",
     "path",
     "format",
@@ -45,7 +53,31 @@ pub const JOB_KEYS: [&str; 10] = [
     "stride",
     "max_frames",
     "depth_model",
+    "align",
+    "max_ate_m",
+    "max_rotation_deg",
+    "max_still_ratio",
 ];
+
+/// What a job's result must meet (each unset bound is not checked); with any bound set, every
+/// frame must also be tracked. Not part of [`JobSpec`]: changing a bound does not rerun a job.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Bounds {
+    /// Largest ATE, metres.
+    pub max_ate_m: Option<f64>,
+    /// Largest orientation-aligned rotation RMSE, degrees.
+    pub max_rotation_deg: Option<f64>,
+    /// Largest ATE as a fraction of the still-camera ATE of the same ground truth (a frozen
+    /// estimate scores 1).
+    pub max_still_ratio: Option<f64>,
+}
+
+impl Bounds {
+    /// Whether no bound is set.
+    pub fn is_empty(&self) -> bool {
+        self == &Self::default()
+    }
+}
 
 /// The only pipeline a job can name today ([`crate::app::dense`]).
 pub const DENSE_PIPELINE: &str = "dense";
@@ -119,6 +151,11 @@ pub struct JobSpec {
     pub max_frames: Option<usize>,
     /// `--depth-model` (prior mode).
     pub depth_model: Option<String>,
+    /// The report's ATE alignment (`se3`, `sim3`) where it differs from the run's own (Sim3
+    /// for mono, SE3 otherwise): for ground truth whose scale disagrees with the
+    /// calibration. Not part of the run, and left out of the hash when unset.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub align: Option<String>,
     /// Backend and adapter.
     pub backend: BackendSpec,
     /// The densa that runs it.
@@ -155,6 +192,8 @@ pub struct Suite {
     pub file: PathBuf,
     /// Its jobs, in file order.
     pub jobs: Vec<JobSpec>,
+    /// Each job's bounds, in the same order.
+    pub bounds: Vec<Bounds>,
 }
 
 impl Suite {
@@ -204,6 +243,7 @@ impl Suite {
         };
         let base = absolute(base);
         let mut specs: Vec<JobSpec> = Vec::with_capacity(jobs.len());
+        let mut bounds: Vec<Bounds> = Vec::with_capacity(jobs.len());
         for (i, job) in jobs.iter().enumerate() {
             let label = match job.get("name").and_then(toml::Value::as_str) {
                 Some(n) => format!("job `{n}` (#{})", i + 1),
@@ -221,12 +261,31 @@ impl Suite {
                 )));
             }
             specs.push(spec);
+            bounds.push(parse_bounds(job).map_err(|m| err(format!("{label}: {m}")))?);
         }
         Ok(Self {
             file: file.to_path_buf(),
             jobs: specs,
+            bounds,
         })
     }
+}
+
+fn parse_bounds(job: &toml::Table) -> Result<Bounds, String> {
+    let bound = |key: &str| -> Result<Option<f64>, String> {
+        match job.get(key) {
+            None => Ok(None),
+            Some(v) => match v.as_float().or_else(|| v.as_integer().map(|i| i as f64)) {
+                Some(x) if x.is_finite() && x > 0.0 => Ok(Some(x)),
+                _ => Err(format!("`{key}` must be a number > 0, found {v}")),
+            },
+        }
+    };
+    Ok(Bounds {
+        max_ate_m: bound("max_ate_m")?,
+        max_rotation_deg: bound("max_rotation_deg")?,
+        max_still_ratio: bound("max_still_ratio")?,
+    })
 }
 
 fn parse_job(
@@ -335,6 +394,15 @@ fn parse_job(
             }
         }
     };
+    let align = match string("align")? {
+        None => None,
+        Some(a) if a == "se3" || a == "sim3" => Some(a),
+        Some(a) => {
+            return Err(format!(
+                "`align` must be \"se3\" or \"sim3\", found \"{a}\""
+            ));
+        }
+    };
     Ok(JobSpec {
         name,
         path,
@@ -346,6 +414,7 @@ fn parse_job(
         stride,
         max_frames,
         depth_model,
+        align,
         backend: backend.clone(),
         densa: densa.clone(),
     })
