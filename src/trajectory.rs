@@ -8,7 +8,8 @@
 //!   or from the frame index at 10 Hz, see [`KITTI_FRAME_PERIOD_SECS`]).
 //!
 //! Readers check every line and report the file and line number on error; timestamps must be
-//! strictly increasing and every value finite. Writers print the shortest decimal form that
+//! strictly increasing, every value finite, quaternions of non-zero norm and KITTI rotations
+//! orthonormal ([`crate::io::checks::rotation_defect`]). Writers print the shortest decimal form that
 //! reads back to the same `f64`, and write atomically ([`crate::fsutil::write_atomic`]).
 
 use crate::geometry::Se3;
@@ -200,6 +201,10 @@ impl Trajectory {
                 [v[4], v[5], v[6], v[7]],
                 [v[8], v[9], v[10], v[11]],
             ];
+            let rotation = [[v[0], v[1], v[2]], [v[4], v[5], v[6]], [v[8], v[9], v[10]]];
+            if let Some(defect) = crate::io::checks::rotation_defect(rotation) {
+                return Err(parse_error(source, line, defect));
+            }
             traj.push(stamp, Se3::from_rows_3x4(rows));
         }
         if let Some(s) = stamps_secs

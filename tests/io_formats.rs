@@ -887,7 +887,7 @@ fn nan_in_calibration_names_file_and_line() {
     )
     .unwrap();
     let c = kitti::parse_calib(&kdir.join("calib.txt")).unwrap();
-    assert!((c.baseline_m - 0.5).abs() < 1e-12);
+    assert!((c.baseline_m().unwrap() - 0.5).abs() < 1e-12);
     assert_eq!(c.intrinsics, Intrinsics::new(710.0, 710.0, 600.0, 180.0));
 }
 

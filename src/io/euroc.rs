@@ -22,11 +22,19 @@
 //! - `mav0/state_groundtruth_estimate0/data.csv` (`ns, px, py, pz, qw, qx, qy, qz, …`: the body
 //!   pose `world_from_body`, quaternion **w first**), with
 //!   `world_from_cam0 = world_from_body · T_BS(cam0)`.
+//!
+//!   A ground-truth file that does not parse is logged and left out: the run goes on without
+//!   scoring ([`super::Dataset::ground_truth_unusable`]). The intrinsics must fit the
+//!   `resolution` ([`super::checks`]).
 
+use super::checks::check_intrinsics;
 use super::image_io::check_size;
 use super::preprocess::{Calibration, CameraModel, RadTan, stereo_rectify};
 use super::sequence::{SequenceDataset, SequenceParts, SourceFrame, SourceGeometry};
-use super::{DatasetError, LoadOptions, dir_name, parse_f64_fields, read_text, require_dir};
+use super::{
+    DatasetError, LoadOptions, dir_name, parse_f64_fields, read_ground_truth, read_text,
+    require_dir,
+};
 use crate::Trajectory;
 use crate::geometry::{Intrinsics, Se3, So3};
 use glam::{DQuat, DVec3};
@@ -199,6 +207,12 @@ pub fn parse_sensor_yaml(path: &Path) -> Result<EurocCamera, DatasetError> {
             format!("invalid intrinsics {intrinsics:?}"),
         ));
     }
+    check_intrinsics(
+        path,
+        "intrinsics [fu, fv, cu, cv]",
+        &intrinsics,
+        (y.resolution[0], y.resolution[1]),
+    )?;
     let distortion = RadTan::from_slice(&y.distortion_coefficients).ok_or_else(|| {
         calib_err(
             path,
@@ -395,20 +409,19 @@ pub fn open(dir: &Path, options: &LoadOptions) -> Result<SequenceDataset, Datase
     let cam0_from_rect = rect.left_from_rect_l();
     let gt_tum = root.join(GT_TUM_PATH);
     let gt_state = mav0.join(GT_STATE_PATH);
-    let world_from_cam0 = if gt_tum.is_file() {
-        Some(Trajectory::read_tum(&gt_tum)?)
-    } else if gt_state.is_file() {
-        let body = parse_state_groundtruth(&gt_state)?;
-        Some(Trajectory {
-            stamps_secs: body.stamps_secs,
-            world_from_cam: body
-                .world_from_cam
-                .iter()
-                .map(|wb| *wb * cam0.body_from_cam)
-                .collect(),
-        })
+    let (world_from_cam0, ground_truth_unusable) = if gt_tum.is_file() {
+        read_ground_truth(&gt_tum, || Trajectory::read_tum(&gt_tum))
     } else {
-        None
+        read_ground_truth(&gt_state, || {
+            parse_state_groundtruth(&gt_state).map(|body| Trajectory {
+                stamps_secs: body.stamps_secs,
+                world_from_cam: body
+                    .world_from_cam
+                    .iter()
+                    .map(|wb| *wb * cam0.body_from_cam)
+                    .collect(),
+            })
+        })
     };
     let ground_truth = world_from_cam0.map(|t| Trajectory {
         stamps_secs: t.stamps_secs,
@@ -426,6 +439,7 @@ pub fn open(dir: &Path, options: &LoadOptions) -> Result<SequenceDataset, Datase
         geometry: SourceGeometry::Rectify(Box::new(rect)),
         depth_scale: None,
         ground_truth,
+        ground_truth_unusable,
     };
     SequenceDataset::new(parts, options)
 }

@@ -4,8 +4,10 @@
 //! with one line `fx fy cx cy [k1 k2 p1 p2 [k3]]` (DROID-SLAM's format; radial-tangential
 //! distortion, applied only with [`LoadOptions::undistort`]) and optionally `timestamps.txt`
 //! with one timestamp in seconds per image (strictly increasing). Without it frame `k` is at
-//! `k /` [`LoadOptions::folder_fps`]. All images must have the size of the first one.
+//! `k /` [`LoadOptions::folder_fps`]. All images must have the size of the first one, and the
+//! intrinsics must fit it ([`super::checks`]).
 
+use super::checks::check_intrinsics;
 use super::image_io::image_dimensions;
 use super::preprocess::{Calibration, RadTan};
 use super::sequence::{SequenceDataset, SequenceParts, SourceFrame, SourceGeometry};
@@ -121,9 +123,14 @@ pub fn open(dir: &Path, options: &LoadOptions) -> Result<SequenceDataset, Datase
             what: format!("images ({})", IMAGE_EXTENSIONS.join(", ")),
         });
     }
-    let calib = match options.calibration {
-        Some(c) => c,
-        None => parse_calib(&dir.join("calib.txt"))?,
+    let calib_path = dir.join("calib.txt");
+    let (calib, calib_source, field) = match options.calibration {
+        Some(c) => (c, dir, "the calibration given (LoadOptions::calibration)"),
+        None => (
+            parse_calib(&calib_path)?,
+            calib_path.as_path(),
+            "fx fy cx cy",
+        ),
     };
     let ts_path = dir.join("timestamps.txt");
     let stamps = if ts_path.is_file() {
@@ -141,6 +148,7 @@ pub fn open(dir: &Path, options: &LoadOptions) -> Result<SequenceDataset, Datase
             .collect()
     };
     let size = image_dimensions(&images[0])?;
+    check_intrinsics(calib_source, field, &calib.intrinsics, size)?;
     let frames = images
         .into_iter()
         .zip(stamps)
@@ -159,6 +167,7 @@ pub fn open(dir: &Path, options: &LoadOptions) -> Result<SequenceDataset, Datase
         geometry: SourceGeometry::for_monocular(&calib, size, options.undistort),
         depth_scale: None,
         ground_truth: None,
+        ground_truth_unusable: None,
     };
     SequenceDataset::new(parts, options)
 }

@@ -25,6 +25,7 @@
 //! Frames are loaded lazily by [`Dataset::frame`]; a dataset only keeps file lists,
 //! calibration and remap tables in memory.
 
+pub mod checks;
 pub mod euroc;
 pub mod folder;
 pub mod frame;
@@ -244,10 +245,22 @@ impl DatasetFormat {
         match self {
             Self::Tum => format!("{} is a TUM RGB-D folder (one camera)", dir.display()),
             Self::Euroc => format!("{} not found", dir.join("mav0/cam1").display()),
-            Self::Kitti => format!(
-                "{} (or image_r) not found",
-                dir.join(kitti::KITTI_IMAGE_DIRS[0].1).display()
-            ),
+            Self::Kitti => {
+                let has_right = kitti::KITTI_IMAGE_DIRS
+                    .iter()
+                    .any(|(_, r)| dir.join(r).is_dir());
+                if has_right {
+                    format!(
+                        "{} has no P1 row (the right camera)",
+                        dir.join("calib.txt").display()
+                    )
+                } else {
+                    format!(
+                        "{} (or image_r) not found",
+                        dir.join(kitti::KITTI_IMAGE_DIRS[0].1).display()
+                    )
+                }
+            }
             Self::Folder => format!("{} is an image folder (one camera)", dir.display()),
         }
     }
@@ -375,6 +388,16 @@ pub trait Dataset: Send + Sync {
     fn frame(&self, i: usize) -> Result<Frame, DatasetError>;
     /// Ground truth `world_from_cam` of the delivered (left, rectified) camera, if any.
     fn ground_truth(&self) -> Option<&Trajectory>;
+    /// Why the dataset's ground-truth file could not be used (it names the file and the
+    /// line), when it has one that does not parse: the run goes on and is not scored.
+    fn ground_truth_unusable(&self) -> Option<&str> {
+        None
+    }
+    /// The first delivered frame's (left) image file and its size before preprocessing,
+    /// for datasets read from files.
+    fn source_image(&self) -> Option<(&Path, (u32, u32))> {
+        None
+    }
 }
 
 /// Frames [`for_each_prefetched`] decodes ahead of the consumer: the slack that lets the
@@ -522,6 +545,22 @@ pub fn open_dataset(
         DatasetFormat::Folder => folder::open(path, options)?,
     };
     Ok(Box::new(ds))
+}
+
+/// Reads the ground-truth file `path` with `read` when it exists. A file that cannot be
+/// read gives no ground truth and the reason (which the run reports): the run goes on
+/// without scoring instead of failing on a file it does not need.
+pub(crate) fn read_ground_truth<E: std::fmt::Display>(
+    path: &Path,
+    read: impl FnOnce() -> Result<Trajectory, E>,
+) -> (Option<Trajectory>, Option<String>) {
+    if !path.is_file() {
+        return (None, None);
+    }
+    match read() {
+        Ok(t) => (Some(t), None),
+        Err(e) => (None, Some(e.to_string())),
+    }
 }
 
 /// Errors with [`DatasetError::Missing`] unless `path` is a directory.

@@ -103,6 +103,9 @@ pub struct SequenceParts {
     pub depth_scale: Option<f64>,
     /// Ground truth of the delivered camera.
     pub ground_truth: Option<Trajectory>,
+    /// Why the ground-truth file could not be used, when it does not parse
+    /// ([`Dataset::ground_truth_unusable`]).
+    pub ground_truth_unusable: Option<String>,
 }
 
 /// A dataset backed by image files, with a fixed preprocessing pipeline.
@@ -123,6 +126,7 @@ pub struct SequenceDataset {
     row_timing: Option<RowTiming>,
     depth_scale: Option<f64>,
     ground_truth: Option<Trajectory>,
+    ground_truth_unusable: Option<String>,
     load_right: bool,
     load_depth: bool,
 }
@@ -143,10 +147,22 @@ impl SequenceDataset {
                 ),
             });
         }
-        let frames = source_indices
+        let frames: Vec<SourceFrame> = source_indices
             .iter()
             .map(|&i| parts.frames[i].clone())
             .collect();
+        // Only the right images of the frames delivered, and only when they are loaded.
+        if options.load_right
+            && let Some(r) = frames
+                .iter()
+                .filter_map(|f| f.right.as_ref())
+                .find(|r| !r.is_file())
+        {
+            return Err(DatasetError::Missing {
+                path: r.clone(),
+                what: "right image matching the left one".into(),
+            });
+        }
         let (w0, h0) = parts.source_size;
         let mut k = parts.geometry.intrinsics();
         let mut size = (w0, h0);
@@ -213,6 +229,7 @@ impl SequenceDataset {
             out_size: size,
             depth_scale: parts.depth_scale,
             ground_truth: parts.ground_truth,
+            ground_truth_unusable: parts.ground_truth_unusable,
             load_right: options.load_right,
             load_depth: options.load_depth,
             row_timing,
@@ -376,6 +393,15 @@ impl Dataset for SequenceDataset {
 
     fn ground_truth(&self) -> Option<&Trajectory> {
         self.ground_truth.as_ref()
+    }
+
+    fn ground_truth_unusable(&self) -> Option<&str> {
+        self.ground_truth_unusable.as_deref()
+    }
+
+    fn source_image(&self) -> Option<(&std::path::Path, (u32, u32))> {
+        let first = self.frames.first()?;
+        Some((first.left.as_path(), self.source_size))
     }
 }
 

@@ -14,14 +14,20 @@
 //!   dataset folder (`fx fy cx cy [k1 k2 p1 p2 [k3]]`, see [`super::folder::parse_calib`]);
 //!   the TUM-published colour camera of the sequence, chosen by the folder name containing
 //!   `freiburg1`/`fr1`, `freiburg2`/`fr2` or `freiburg3`/`fr3` (640x480).
+//!   The intrinsics must fit the image size ([`super::checks`]).
+//! - A `groundtruth.txt` that does not parse is logged and left out: the run goes on without
+//!   scoring ([`super::Dataset::ground_truth_unusable`]).
 //! - **Distortion** (`d0..d4 = k1 k2 p1 p2 k3`) is ignored unless [`LoadOptions::undistort`] is
 //!   set (default off, like DROID-SLAM's TUM evaluation).
 
+use super::checks::check_intrinsics;
 use super::folder::parse_calib;
 use super::image_io::image_dimensions;
 use super::preprocess::{Calibration, RadTan};
 use super::sequence::{SequenceDataset, SequenceParts, SourceFrame, SourceGeometry};
-use super::{DatasetError, LoadOptions, dir_name, parse_f64_token, read_text, require_dir};
+use super::{
+    DatasetError, LoadOptions, dir_name, parse_f64_token, read_ground_truth, read_text, require_dir,
+};
 use crate::Trajectory;
 use crate::geometry::Intrinsics;
 use std::path::{Path, PathBuf};
@@ -221,12 +227,19 @@ pub fn open(dir: &Path, options: &LoadOptions) -> Result<SequenceDataset, Datase
 
     let calib_file = dir.join("calibration.txt");
     let (calib, size) = if let Some(c) = options.calibration {
-        (c, image_dimensions(&frames[0].left)?)
+        let size = image_dimensions(&frames[0].left)?;
+        check_intrinsics(
+            dir,
+            "the calibration given (LoadOptions::calibration)",
+            &c.intrinsics,
+            size,
+        )?;
+        (c, size)
     } else if calib_file.is_file() {
-        (
-            parse_calib(&calib_file)?,
-            image_dimensions(&frames[0].left)?,
-        )
+        let c = parse_calib(&calib_file)?;
+        let size = image_dimensions(&frames[0].left)?;
+        check_intrinsics(&calib_file, "fx fy cx cy", &c.intrinsics, size)?;
+        (c, size)
     } else {
         let name = dir_name(dir);
         let c = calibration_for_name(&name).ok_or_else(|| DatasetError::Calibration {
@@ -240,11 +253,8 @@ pub fn open(dir: &Path, options: &LoadOptions) -> Result<SequenceDataset, Datase
     };
 
     let gt_path = dir.join("groundtruth.txt");
-    let ground_truth = if gt_path.is_file() {
-        Some(Trajectory::read_tum(&gt_path)?)
-    } else {
-        None
-    };
+    let (ground_truth, ground_truth_unusable) =
+        read_ground_truth(&gt_path, || Trajectory::read_tum(&gt_path));
 
     let parts = SequenceParts {
         name: format!("tum:{}", dir_name(dir)),
@@ -253,6 +263,7 @@ pub fn open(dir: &Path, options: &LoadOptions) -> Result<SequenceDataset, Datase
         geometry: SourceGeometry::for_monocular(&calib, size, options.undistort),
         depth_scale: depth.as_ref().map(|_| TUM_DEPTH_SCALE),
         ground_truth,
+        ground_truth_unusable,
     };
     SequenceDataset::new(parts, options)
 }
