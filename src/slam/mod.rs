@@ -564,6 +564,7 @@ impl Slam {
             cam_from_world: pose,
             disp,
             known,
+            estimated: vec![false; self.setup.cells()],
             frozen: false,
             color,
         });

@@ -527,12 +527,17 @@ impl Rounds {
             // out) carry much of the texture. A cell no edge saw keeps its filled-in guess and
             // stays unknown, except in mono, where every cell joins (the figures behind both
             // rules: docs/experiments.md). Prior mode's robust scale fit still reads only the
-            // cells its depth map covered (`depth_init::carried_disp`).
+            // cells its depth map covered (`depth_init::carried_disp`). `estimated` records
+            // the cells an edge saw with confidence in every mode (the point cloud's cells).
             let all_cells = setup.mode == SlamMode::Mono;
             for (e, edge) in edges.iter().enumerate() {
                 let kf = &mut video[kfs[edge.source]];
-                for (k, known) in kf.known.iter_mut().enumerate() {
-                    if all_cells || out.weight[2 * (e * hw + k)] > setup.tuning.confident_weight {
+                for (k, (known, estimated)) in
+                    kf.known.iter_mut().zip(kf.estimated.iter_mut()).enumerate()
+                {
+                    let confident = out.weight[2 * (e * hw + k)] > setup.tuning.confident_weight;
+                    *estimated |= confident;
+                    if all_cells || confident {
                         *known = true;
                     }
                 }

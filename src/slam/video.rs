@@ -67,6 +67,10 @@ pub(crate) struct Keyframe {
     pub disp: Vec<f64>,
     /// Cells whose inverse depth is measured (sensor) or estimated by BA, not filled in.
     pub known: Vec<bool>,
+    /// Cells whose inverse depth a BA edge observed with confidence
+    /// (`system.confident_weight`): in mono, where every cell is `known`, the ones that are
+    /// estimates rather than guesses.
+    pub estimated: Vec<bool>,
     /// Images and features released to bound memory; the pose and depths stay, but the
     /// keyframe no longer takes part in any BA.
     pub frozen: bool,
@@ -80,6 +84,7 @@ impl Keyframe {
         self.data.memory_bytes()
             + self.disp.len() * 8
             + self.known.len()
+            + self.estimated.len()
             + self.color.as_raw().len()
     }
 
@@ -271,6 +276,7 @@ mod tests {
             cam_from_world,
             disp: vec![0.5; GW * GH],
             known: vec![true; GW * GH],
+            estimated: vec![false; GW * GH],
             frozen: false,
             color: RgbImage::new(GW as u32, GH as u32),
         }
