@@ -162,6 +162,32 @@ pub struct EvalReport {
     pub rpe_rot_deg: ErrorStats,
     /// The alignment `ref_from_est` as storage `[tx, ty, tz, qx, qy, qz, qw, s]`.
     pub ref_from_est: [f64; 8],
+    /// RMS distance of the matched reference positions from their mean, metres: what fixes
+    /// the rotation of an SE3 or Sim3 alignment.
+    pub reference_spread_m: f64,
+    /// What makes the figures less reliable than they look (see [`alignment_warning`]).
+    pub warnings: Vec<String>,
+}
+
+/// Below this [`EvalReport::reference_spread_m`] (metres) the rotation of a position
+/// alignment is poorly determined, and the report warns.
+pub const MIN_ALIGNMENT_SPREAD_M: f64 = 0.1;
+
+/// The warning for an SE3 or Sim3 alignment fitted to positions that spread less than
+/// [`MIN_ALIGNMENT_SPREAD_M`]: position errors of `ate_m` over a spread of `spread_m` can
+/// turn the fitted rotation by about `atan(ate_m / spread_m)`, which then goes into the APE
+/// rotation. `None` when the alignment has no rotation or the positions spread enough.
+pub fn alignment_warning(alignment: Alignment, spread_m: f64, ate_m: f64) -> Option<String> {
+    if alignment == Alignment::None || spread_m >= MIN_ALIGNMENT_SPREAD_M {
+        return None;
+    }
+    let turn_deg = ate_m.atan2(spread_m).to_degrees();
+    Some(format!(
+        "the matched reference positions spread only {spread_m:.3} m (RMS about their mean, \
+         under {MIN_ALIGNMENT_SPREAD_M} m): the rotation of the {alignment} alignment is poorly \
+         determined (position errors of {ate_m:.3} m can turn it by about {turn_deg:.1}°), and \
+         so is the APE rotation; the orientation-only rotation RMSE does not depend on it"
+    ))
 }
 
 impl EvalReport {
@@ -213,6 +239,9 @@ impl EvalReport {
             "rotation RMSE after orientation-only alignment [deg]: {:.6}",
             self.rotation_rmse_deg_orientation_aligned
         );
+        for w in &self.warnings {
+            let _ = writeln!(out, "warning: {w}");
+        }
         out
     }
 }
@@ -276,7 +305,13 @@ pub fn evaluate(
     let orient = metrics::orientation_aligned_rotation_errors_deg(&ref_poses, &est_poses);
     let rotation_rmse_deg_orientation_aligned =
         (orient.iter().map(|e| e * e).sum::<f64>() / orient.len().max(1) as f64).sqrt();
+    let reference_spread_m = position_spread_m(&ref_poses);
+    let warnings = alignment_warning(opts.alignment, reference_spread_m, ate.rmse)
+        .into_iter()
+        .collect();
     Ok(EvalReport {
+        reference_spread_m,
+        warnings,
         rotation_rmse_deg_orientation_aligned,
         alignment: opts.alignment,
         options: *opts,
@@ -290,4 +325,19 @@ pub fn evaluate(
         rpe_rot_deg,
         ref_from_est: ref_from_est.to_storage(),
     })
+}
+
+/// RMS distance of the poses' positions from their mean, metres.
+fn position_spread_m(poses: &[Se3]) -> f64 {
+    if poses.is_empty() {
+        return 0.0;
+    }
+    let n = poses.len() as f64;
+    let mean = poses.iter().map(|p| p.translation).sum::<glam::DVec3>() / n;
+    (poses
+        .iter()
+        .map(|p| (p.translation - mean).length_squared())
+        .sum::<f64>()
+        / n)
+        .sqrt()
 }
