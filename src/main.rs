@@ -446,6 +446,24 @@ fn ensure_runtime_dir() {
     }
 }
 
+/// `e` and its causes joined by `: `, as anyhow's `{:#}`, but without a cause whose text the
+/// message already holds: errors that print their source (`{path}: {source}`) and also return
+/// it from `source()` would otherwise show it twice.
+fn error_chain(e: &anyhow::Error) -> String {
+    let mut text = String::new();
+    for cause in e.chain() {
+        let part = cause.to_string();
+        if text.contains(&part) {
+            continue;
+        }
+        if !text.is_empty() {
+            text.push_str(": ");
+        }
+        text.push_str(&part);
+    }
+    text
+}
+
 fn main() {
     ensure_runtime_dir();
     let cli = Cli::parse();
@@ -455,7 +473,7 @@ fn main() {
             eprintln!("{e}");
             std::process::exit(128 + signal);
         }
-        eprintln!("error: {e:#}");
+        eprintln!("error: {}", error_chain(&e));
         std::process::exit(1);
     }
     if STDOUT_FAILED.load(std::sync::atomic::Ordering::Relaxed) {
@@ -604,9 +622,17 @@ fn run(a: &RunArgs, backend: &BackendChoice, quiet: bool) -> Result<()> {
     let prior = a.prior.apply(mode, &mut config)?;
     a.update.apply(&mut config)?;
     config.validate()?;
-    // The resize rule needs the source size: open once as is, then with the load options.
-    let probe = densa::io::open_dataset(&a.dir, format, &densa::io::LoadOptions::default())
+    // The resize rule needs the source size: open once as is (without the right images and
+    // depth maps, which it does not read), then with the load options.
+    let probe_options = densa::io::LoadOptions {
+        load_right: false,
+        load_depth: false,
+        ..densa::io::LoadOptions::default()
+    };
+    let probe = densa::io::open_dataset(&a.dir, format, &probe_options)
         .with_context(|| format!("opening {}", a.dir.display()))?;
+    // Before the resize, which would report a tiny image by its resized size.
+    densa::app::check_image_size(probe.as_ref())?;
     let (w, h) = probe.image_size();
     drop(probe);
     let mut load = config.input.load_options(w, h);
@@ -796,13 +822,35 @@ fn eval(a: &EvalArgs) -> Result<()> {
         .with_context(|| format!("--align {}", a.align))?;
     let gt = Trajectory::read_tum(&a.gt)?;
     let est = Trajectory::read_tum(&a.est)?;
+    // Each file's own shortfall, named; what only the pair shows names both.
+    let needed = if alignment == Alignment::None {
+        1
+    } else {
+        densa::eval::align::MIN_ALIGNMENT_POSES
+    };
+    for (path, t) in [(&a.gt, &gt), (&a.est, &est)] {
+        if t.is_empty() {
+            bail!(
+                "{}: no poses (expected lines `timestamp tx ty tz qx qy qz qw`)",
+                path.display()
+            );
+        }
+        if t.len() < needed {
+            bail!(
+                "{}: {} poses; the {alignment} alignment needs at least {needed}",
+                path.display(),
+                t.len()
+            );
+        }
+    }
     let options = EvalOptions {
         alignment,
         max_diff_secs: a.max_diff,
         rpe_delta_frames: a.delta,
         ..EvalOptions::default()
     };
-    let report = densa::eval::evaluate(&gt, &est, &options)?;
+    let report = densa::eval::evaluate(&gt, &est, &options)
+        .with_context(|| format!("scoring {} against {}", a.est.display(), a.gt.display()))?;
     if a.json {
         out!("{}", serde_json::to_string_pretty(&report)?);
     } else {

@@ -312,6 +312,7 @@ fn the_dense_pipeline_reports_its_keys() {
     let keys = [
         "dataset",
         "mode",
+        "verdict",
         "frames",
         "keyframes",
         "backend_proximity_edges",
@@ -333,6 +334,7 @@ fn the_dense_pipeline_reports_its_keys() {
         "points",
         "accuracy",
         "ate_rmse_m",
+        "scoring_skipped",
         "prior",
         "rolling_shutter_readout_s",
         "reused_output_fraction",
@@ -349,6 +351,8 @@ fn the_dense_pipeline_reports_its_keys() {
         assert!(json["stages"][stage].is_f64(), "stages.{stage}");
     }
     assert_eq!(json["frames"], 6);
+    assert_eq!(json["verdict"], "complete");
+    assert!(json["scoring_skipped"].is_null(), "{json}");
     assert_eq!(json["backend_passes"], summary.stats.backend_passes);
     assert_eq!(
         json["keyframe_memory_bytes"],

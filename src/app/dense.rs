@@ -214,7 +214,51 @@ impl Pipeline for DensePipeline {
     }
 }
 
-/// Checks, before a run, that `dataset` has what `options.mode` reads: depth maps for `rgbd`
+/// Smallest width and height densa runs on, pixels, both in the source image files and after
+/// preprocessing: 6 cells of the 1/8-resolution grid (smaller grids leave the correlation
+/// pyramid's coarse levels and the frame graph nothing to work with).
+pub const MIN_IMAGE_SIDE_PX: u32 = 48;
+
+/// Errors unless `dataset`'s images are at least [`MIN_IMAGE_SIDE_PX`] on each side: the
+/// source file (its real size, before any resize) and the images as delivered.
+pub fn check_image_size(dataset: &dyn Dataset) -> Result<(), RunError> {
+    let min = MIN_IMAGE_SIDE_PX;
+    let small = |(w, h): (u32, u32)| w < min || h < min;
+    let needed = format!(
+        "densa needs images of at least {min}x{min} pixels ({c}x{c} cells of its \
+         1/8-resolution grid)",
+        c = min / 8
+    );
+    let delivered = dataset.image_size();
+    if let Some((file, (w, h))) = dataset.source_image() {
+        if small((w, h)) {
+            return Err(RunError::Input(format!(
+                "{}: image is {w}x{h} pixels, too small: {needed}",
+                file.display()
+            )));
+        }
+        if small(delivered) {
+            return Err(RunError::Input(format!(
+                "{}: image is {w}x{h} pixels, {}x{} after the resize and crop of the \
+                 configuration ([input]), too small: {needed}",
+                file.display(),
+                delivered.0,
+                delivered.1
+            )));
+        }
+    } else if small(delivered) {
+        return Err(RunError::Input(format!(
+            "{}: images are {}x{} pixels, too small: {needed}",
+            dataset.name(),
+            delivered.0,
+            delivered.1
+        )));
+    }
+    Ok(())
+}
+
+/// Checks, before a run, that `dataset`'s images are large enough ([`check_image_size`]) and
+/// that it has what `options.mode` reads: depth maps for `rgbd`
 /// and for `prior` with a simulated model (which degrades the true depth), a stereo pair for
 /// `stereo`, a depth model for `prior`. `source` (the dataset's folder and layout) lets the
 /// message name the missing file; the message also names a mode that would work.
@@ -223,6 +267,7 @@ pub fn check_mode_inputs(
     options: &RunOptions,
     source: Option<(&Path, DatasetFormat)>,
 ) -> Result<(), RunError> {
+    check_image_size(dataset)?;
     let has_depth = dataset.has_depth();
     // Depth the folder has though the dataset was opened without it (as for stereo).
     let lists_depth = has_depth || source.is_some_and(|(dir, format)| format.lists_depth(dir));

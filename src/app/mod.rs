@@ -17,11 +17,12 @@ pub mod run;
 pub mod summary;
 
 pub use dense::{
-    DensePipeline, DenseRunSummary, DenseStats, RunOptions, check_mode_inputs, run_dense,
+    DensePipeline, DenseRunSummary, DenseStats, MIN_IMAGE_SIDE_PX, RunOptions, check_image_size,
+    check_mode_inputs, run_dense,
 };
 pub use pipeline::{Pipeline, PipelineOutput, PipelineStats};
 pub use run::{
     RunError, RunResult, resolve_run_backend, run_dataset, signal_name, stop_on_signals,
     stop_signal, write_outputs,
 };
-pub use summary::{AccuracySummary, RunSummary, peak_rss_bytes};
+pub use summary::{AccuracySummary, RunSummary, Verdict, peak_rss_bytes};

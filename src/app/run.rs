@@ -19,7 +19,7 @@
 //! the last one with none.
 
 use super::pipeline::{Pipeline, PipelineOutput, PipelineStats};
-use super::summary::{AccuracySummary, RunSummary, peak_rss_bytes};
+use super::summary::{AccuracySummary, RunSummary, Verdict, peak_rss_bytes};
 use crate::config::SlamMode;
 use crate::eval::{Alignment, EvalOptions, evaluate};
 use crate::fsutil::StagedDir;
@@ -62,10 +62,18 @@ pub enum RunError {
 /// What [`run_dataset`] returns: the summary and the pipeline's products.
 pub type RunResult<S> = Result<(RunSummary<S>, PipelineOutput<S>), RunError>;
 
+/// A [`RunError::Write`] for `path`; the message leaves out the path when `e` starts with it
+/// (the trajectory and PLY writers' errors name their file), so that it is named once.
 fn write_err(path: &Path, e: impl std::fmt::Display) -> RunError {
+    let message = e.to_string();
+    let prefix = format!("{}: ", path.display());
+    let message = match message.strip_prefix(&prefix) {
+        Some(rest) => rest.to_string(),
+        None => message,
+    };
     RunError::Write {
         path: path.to_path_buf(),
-        message: e.to_string(),
+        message,
     }
 }
 
@@ -169,6 +177,9 @@ pub fn run_dataset<P: Pipeline>(
     mut progress: impl FnMut(usize) + Send,
 ) -> RunResult<P::Stats> {
     let staged = StagedDir::create(out)?;
+    if let Some(why) = dataset.ground_truth_unusable() {
+        tracing::warn!("ground truth not used, the run will not be scored: {why}");
+    }
     let started = Instant::now();
     let mut pipeline = setup()?;
     let name = pipeline.name().to_string();
@@ -226,14 +237,28 @@ pub fn run_dataset<P: Pipeline>(
     });
     let output = output.map_err(|e| RunError::Pipeline(Box::new(e)))?;
     let wall_s = started.elapsed().as_secs_f64();
-    let accuracy = evaluate_run(dataset, mode, &output);
+    let (accuracy, scoring_skipped) = match evaluate_run(dataset, mode, &output) {
+        Ok(a) => (Some(a), None),
+        Err(reason) => (None, Some(reason)),
+    };
+    let tracked_frames = output.frames.saturating_sub(output.lost_frames.len());
+    let verdict = Verdict::of(output.frames, tracked_frames, stop_reason.is_some());
+    if verdict == Verdict::MostlyLost {
+        tracing::warn!(
+            "{} of {} frames lost: the trajectory is mostly guesses",
+            output.lost_frames.len(),
+            output.frames
+        );
+    }
     let mut summary = RunSummary {
+        verdict,
+        scoring_skipped,
         dataset: dataset.name().to_string(),
         pipeline: name,
         mode,
         frames: output.frames,
         keyframes: output.keyframes.len(),
-        tracked_frames: output.frames.saturating_sub(output.lost_frames.len()),
+        tracked_frames,
         lost_frames: output.lost_frames.clone(),
         partial: stop_reason.is_some(),
         stop_reason,
@@ -253,36 +278,48 @@ pub fn run_dataset<P: Pipeline>(
     Ok((summary, output))
 }
 
-/// The trajectory's accuracy against the dataset's ground truth, when it has one (`None`,
-/// logged, when the two cannot be compared).
+/// The trajectory's accuracy against the dataset's ground truth, or why the run is not
+/// scored: no ground truth, a ground-truth file that does not parse, or a trajectory that
+/// cannot be compared with it (logged).
 fn evaluate_run<S>(
     dataset: &dyn Dataset,
     mode: SlamMode,
     output: &PipelineOutput<S>,
-) -> Option<AccuracySummary> {
+) -> Result<AccuracySummary, String> {
     let alignment = if mode == SlamMode::Mono {
         Alignment::Sim3
     } else {
         Alignment::Se3
     };
-    let gt = dataset.ground_truth()?;
+    let gt = match (dataset.ground_truth(), dataset.ground_truth_unusable()) {
+        (Some(gt), _) => gt,
+        (None, Some(why)) => return Err(format!("ground truth unusable: {why}")),
+        (None, None) => return Err(super::summary::NO_GROUND_TRUTH.into()),
+    };
     let opts = EvalOptions {
         alignment,
         ..EvalOptions::default()
     };
     match evaluate(gt, &output.trajectory, &opts) {
-        Ok(r) => Some(AccuracySummary {
-            alignment,
-            matched: r.matched_pairs,
-            ate_rmse_m: r.ate.rmse,
-            rotation_rmse_deg: r.rotation_rmse_deg,
-            rotation_rmse_deg_orientation_aligned: r.rotation_rmse_deg_orientation_aligned,
-            rpe_trans_rmse_m: r.rpe_trans.rmse,
-            scale: r.ref_from_est[7],
-        }),
+        Ok(r) => {
+            for w in &r.warnings {
+                tracing::warn!("accuracy: {w}");
+            }
+            Ok(AccuracySummary {
+                alignment,
+                matched: r.matched_pairs,
+                ate_rmse_m: r.ate.rmse,
+                rotation_rmse_deg: r.rotation_rmse_deg,
+                rotation_rmse_deg_orientation_aligned: r.rotation_rmse_deg_orientation_aligned,
+                rpe_trans_rmse_m: r.rpe_trans.rmse,
+                scale: r.ref_from_est[7],
+                reference_spread_m: r.reference_spread_m,
+                warnings: r.warnings,
+            })
+        }
         Err(e) => {
             tracing::warn!(error = %e, "could not evaluate against the ground truth");
-            None
+            Err(format!("could not evaluate against the ground truth: {e}"))
         }
     }
 }

@@ -28,6 +28,54 @@ pub struct AccuracySummary {
     pub rpe_trans_rmse_m: f64,
     /// Scale of the Sim3 alignment (1 for SE3).
     pub scale: f64,
+    /// RMS distance of the matched ground-truth positions from their mean, metres
+    /// ([`crate::eval::EvalReport::reference_spread_m`]).
+    pub reference_spread_m: f64,
+    /// What makes these figures less reliable than they look (e.g. an alignment rotation
+    /// that positions spanning a few centimetres leave poorly determined).
+    pub warnings: Vec<String>,
+}
+
+/// `scoring_skipped` of a dataset without ground truth.
+pub const NO_GROUND_TRUTH: &str = "the dataset has no ground truth";
+
+/// Fraction of the frames above which a run counts as mostly lost ([`Verdict::MostlyLost`]).
+pub const MOSTLY_LOST_FRACTION: f64 = 0.5;
+
+/// What a run's outputs are worth, in one word (`summary.json`'s `verdict`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Verdict {
+    /// Every frame was processed and most were tracked.
+    Complete,
+    /// The run stopped early (`stop_reason`); most of the frames it processed were tracked.
+    Partial,
+    /// More than [`MOSTLY_LOST_FRACTION`] of the frames were lost: the trajectory is mostly
+    /// guesses, whether or not the run reached the last frame.
+    MostlyLost,
+}
+
+impl Verdict {
+    /// The verdict of a run over `frames` frames of which `tracked` were tracked.
+    pub fn of(frames: usize, tracked: usize, stopped_early: bool) -> Self {
+        let lost = frames.saturating_sub(tracked);
+        if lost as f64 > MOSTLY_LOST_FRACTION * frames as f64 {
+            Self::MostlyLost
+        } else if stopped_early {
+            Self::Partial
+        } else {
+            Self::Complete
+        }
+    }
+
+    /// The name in `summary.json`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Complete => "complete",
+            Self::Partial => "partial",
+            Self::MostlyLost => "mostly_lost",
+        }
+    }
 }
 
 /// `summary.json` of a run whose pipeline reports `S`.
@@ -39,6 +87,8 @@ pub struct RunSummary<S> {
     pub pipeline: String,
     /// Sensor mode.
     pub mode: SlamMode,
+    /// `complete`, `partial` or `mostly_lost` ([`Verdict`]).
+    pub verdict: Verdict,
     /// Frames read.
     pub frames: usize,
     /// Keyframes at the end.
@@ -71,6 +121,10 @@ pub struct RunSummary<S> {
     pub accuracy: Option<AccuracySummary>,
     /// `ate_rmse_m`, repeated at the top level for scripts.
     pub ate_rmse_m: Option<f64>,
+    /// Why the run was not scored (`accuracy` is `null`): no ground truth, a ground-truth file
+    /// that does not parse (naming the file and line), or a trajectory it cannot be compared
+    /// with; `null` when it was scored.
+    pub scoring_skipped: Option<String>,
     /// The pipeline's own statistics, at the top level of `summary.json`.
     #[serde(flatten)]
     pub stats: S,
@@ -127,6 +181,22 @@ impl<S: PipelineStats> RunSummary<S> {
                 a.rpe_trans_rmse_m,
                 a.scale,
                 a.matched
+            );
+            for w in &a.warnings {
+                s += &format!("WARNING: {w}\n");
+            }
+        }
+        if let Some(r) = &self.scoring_skipped
+            && self.accuracy.is_none()
+            && r != NO_GROUND_TRUTH
+        {
+            s += &format!("not scored: {r}\n");
+        }
+        if self.verdict == Verdict::MostlyLost {
+            s += &format!(
+                "WARNING: {} of {} frames lost: the trajectory is mostly guesses\n",
+                self.lost_frames.len(),
+                self.frames
             );
         }
         if let Some(m) = self.peak_rss_bytes {
