@@ -382,3 +382,25 @@ fn write_staged<S: PipelineStats>(
         .map_err(|e| write_err(&dest, e))?;
     Ok(dest)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_write_error_names_its_file_once() {
+        let path = Path::new("/out/.staging/trajectory.tum");
+        let inner = crate::trajectory::TrajectoryError::Io {
+            path: path.to_path_buf(),
+            source: std::io::Error::from(std::io::ErrorKind::PermissionDenied),
+        };
+        let msg = write_err(path, inner).to_string();
+        assert_eq!(msg.matches("trajectory.tum").count(), 1, "{msg}");
+        assert!(
+            msg.starts_with("writing /out/.staging/trajectory.tum: "),
+            "{msg}"
+        );
+        let other = write_err(path, "disk full").to_string();
+        assert_eq!(other, "writing /out/.staging/trajectory.tum: disk full");
+    }
+}
