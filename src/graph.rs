@@ -24,9 +24,10 @@
 //!   `|di| + |dj| ≤ max(min(|i − j| − 2, nms), 0)` (non-maximum suppression).
 //! - Revisits ([`ProximityParams::revisit_factor`] `= ρ`, off in DROID's rule): a candidate
 //!   `(i, j)`, `j < i`, is kept only when the camera went farther from `j` in between and
-//!   came back: `max_{j<k<i} d(j, k) ≥ ρ · d(i, j)`. Forward motion moves steadily away
-//!   (`d(j, k)` grows with `k`), so it adds no such edge; a camera going back and forth over
-//!   a scene does.
+//!   came back: `max_{j<k<i} m(j, k) ≥ ρ · m(j, i)` for a motion measure `m`
+//!   ([`FactorGraph::add_proximity_factors_with`]; the frame distance by default). Forward
+//!   motion moves steadily away (`m(j, k)` grows with `k`), so it adds no such edge; a camera
+//!   going back and forth over a scene does.
 //! - Budget: when `max_factors` is given and the active edges plus the new ones exceed it, the
 //!   oldest active edges (highest age, ties by `(ii, jj)`) retire to the inactive store so that
 //!   `max_factors − new` remain.
@@ -446,6 +447,21 @@ impl<P: Default> FactorGraph<P> {
         params: &ProximityParams,
         distance: &dyn Fn(usize, usize) -> f64,
     ) -> Result<usize, GraphError> {
+        self.add_proximity_factors_with(params, distance, None)
+    }
+
+    /// [`Self::add_proximity_factors`] with the motion measure `motion(j, k)` of the revisit
+    /// rule (module docs; `None`: the frame distance `distance(k, j)`).
+    pub fn add_proximity_factors_with(
+        &mut self,
+        params: &ProximityParams,
+        distance: &dyn Fn(usize, usize) -> f64,
+        motion: Option<&dyn Fn(usize, usize) -> f64>,
+    ) -> Result<usize, GraphError> {
+        let motion = |j: usize, k: usize| match motion {
+            Some(m) => m(j, k),
+            None => distance(k, j),
+        };
         let &ProximityParams {
             t0,
             t1,
@@ -496,20 +512,24 @@ impl<P: Default> FactorGraph<P> {
         }
         // Candidates: i − j > radius + 1 (nearer pairs are the neighbourhood above).
         let mut cands: Vec<(f64, usize, usize)> = Vec::new();
-        // With the revisit rule, `excursion[j - t1][i - j]` = max over j < k < i of d(j, k).
-        let excursion: Vec<Vec<f64>> = match params.revisit_factor {
-            None => Vec::new(),
+        // With the revisit rule, `excursion[j - t1][i - j]` = max over j < k < i of m(j, k)
+        // and `reach[j - t1][i - j]` = m(j, i).
+        let (excursion, reach): (Vec<Vec<f64>>, Vec<Vec<f64>>) = match params.revisit_factor {
+            None => (Vec::new(), Vec::new()),
             Some(_) => (t1..t_end)
                 .map(|j| {
                     let mut run = vec![0.0f64; t_end - j];
-                    for k in j + 1..t_end.saturating_sub(1) {
-                        let d = distance(j, k);
-                        let d = if d.is_finite() { d } else { f64::INFINITY };
-                        run[k + 1 - j] = run[k - j].max(d);
+                    let mut to = vec![0.0f64; t_end - j];
+                    for k in j + 1..t_end {
+                        let m = motion(j, k);
+                        to[k - j] = if m.is_nan() { f64::INFINITY } else { m };
+                        if k + 1 < t_end {
+                            run[k + 1 - j] = run[k - j].max(to[k - j]);
+                        }
                     }
-                    run
+                    (run, to)
                 })
-                .collect(),
+                .unzip(),
         };
         for i in t0..t_end {
             for j in t1..t_end {
@@ -517,7 +537,7 @@ impl<P: Default> FactorGraph<P> {
                     let d = distance(i, j);
                     let revisit = params
                         .revisit_factor
-                        .is_none_or(|rho| excursion[j - t1][i - j] >= rho * d);
+                        .is_none_or(|rho| excursion[j - t1][i - j] >= rho * reach[j - t1][i - j]);
                     if d.is_finite() && d <= params.max_distance_px && revisit {
                         cands.push((d, i, j));
                     }

@@ -134,7 +134,9 @@ fn refill_retracks_non_keyframes_against_the_refined_map() {
 fn backend_proximity_edges_are_added_and_keep_accuracy() {
     // Small motion thresholds give many keyframes, so non-neighbour pairs exist.
     let (s, _dir) = sim_run_with(SlamMode::Rgbd, 48, |c| {
-        c.backend.proximity = true;
+        c.backend.proximity = Some(true);
+        // DROID's rule, every candidate: the sim path has few revisits.
+        c.backend.revisit_factor = None;
         c.filter.thresh_px = 0.5;
     });
     println!("{}", s.to_table());
@@ -147,8 +149,8 @@ fn backend_proximity_edges_are_added_and_keep_accuracy() {
     assert_eq!(s.tracked_frames, 48);
     let a = s.accuracy.unwrap();
     assert!(a.ate_rmse_m < 0.01, "rgbd sim ATE {} m", a.ate_rmse_m);
-    // Off by default: none.
-    let (s, _dir) = sim_run_with(SlamMode::Rgbd, 12, |c| c.filter.thresh_px = 0.5);
+    // Off by default in mono: none.
+    let (s, _dir) = sim_run_with(SlamMode::Mono, 12, |c| c.filter.thresh_px = 0.5);
     assert_eq!(s.stats.backend_proximity_edges, 0);
 }
 

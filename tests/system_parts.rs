@@ -565,6 +565,47 @@ fn graph_neighborhood_sorted_deduplicated_and_order_independent() {
 }
 
 #[test]
+fn graph_proximity_revisits_and_gap() {
+    // 16 keyframes on a line, positions x(k): out to 7 and back (a revisit of 0..=7), while
+    // the frame distance of a forward motion shrinks again far away (its near points leave
+    // the view), so it is no test of a revisit on its own.
+    let x = |k: usize| -> f64 { if k <= 8 { k as f64 } else { 16.0 - k as f64 } };
+    let motion = |j: usize, k: usize| (x(k) - x(j)).abs();
+    let dist = |i: usize, j: usize| -> f64 {
+        let d = motion(j, i);
+        if d > 5.0 { 10.0 - d } else { 3.0 * d }
+    };
+    let run = |params: &ProximityParams, m: Option<&dyn Fn(usize, usize) -> f64>| {
+        let mut g: FactorGraph = FactorGraph::new();
+        g.add_proximity_factors_with(params, &dist, m).unwrap();
+        pairs(&g)
+            .into_iter()
+            .filter(|(i, j)| i.abs_diff(*j) > 2)
+            .collect::<Vec<_>>()
+    };
+    let mut p = ProximityParams::new(0, 0, 16, 1, 0, 7.0);
+    let droid = run(&p, None);
+    // DROID's rule takes the far pairs of the outward leg (distance 10 - 6 = 4 < 7).
+    assert!(droid.contains(&(6, 0)), "{droid:?}");
+    p.revisit_factor = Some(1.5);
+    let revisits = run(&p, Some(&motion));
+    assert!(!revisits.is_empty());
+    for &(i, j) in &revisits {
+        let (a, b) = (i.min(j), i.max(j));
+        assert!(b > 8 && a < 8, "({i}, {j}) is no revisit: {revisits:?}");
+    }
+    // Back at 14 -> x = 2, next to keyframe 2 (and its neighbours), after going out to 8.
+    assert!(
+        revisits.contains(&(14, 2)) || revisits.contains(&(14, 1)) || revisits.contains(&(14, 3)),
+        "{revisits:?}"
+    );
+    // The gap: no candidate nearer than 10 keyframes.
+    p.revisit_factor = None;
+    p.min_gap = 10;
+    assert!(run(&p, None).iter().all(|(i, j)| i.abs_diff(*j) >= 10));
+}
+
+#[test]
 fn graph_proximity_follows_droid_rule() {
     // 12 keyframes; distance = |i - j| except a loop: 11 is close to 0..=2.
     let dist = |i: usize, j: usize| -> f64 {

@@ -472,17 +472,23 @@ pub struct BackendConfig {
     /// Edge budget per keyframe, edges. Default 16 (`droid_backend.py`: `max_factors = 16 ·
     /// t`).
     pub max_factors_per_keyframe: usize,
-    /// Add DROID's proximity edges (non-neighbour pairs by frame distance) to the global pass.
-    /// Default false, chosen on TUM fr1/rpy rgbd and mono and on the KITTI snippet in stereo
-    /// (`densa run`; figures in `docs/defaults.md`); DROID-SLAM adds them (`droid_backend.py`).
-    pub proximity: bool,
+    /// Add proximity edges (non-neighbour pairs by frame distance, DROID's
+    /// `add_proximity_factors`) to the global pass. Default unset: on in rgbd, stereo and
+    /// prior mode, off in mono ([`BackendConfig::proximity_for`]). Chosen on the dev suite
+    /// (`densa batch suites/dev.toml`, `docs/defaults.md`): with `revisit_factor`, fr1/xyz
+    /// rgbd 23.6 -> 8.4 mm and rotation 1.22 -> 0.62°, no other job worse; in mono fr1/xyz
+    /// 79.8 -> 20.3 mm, but the rotation error of three other mono jobs grew by 19-146 %.
+    pub proximity: Option<bool>,
     /// Proximity edges join keyframes at least this many keyframes apart (and more than
     /// `radius + 1`, DROID's rule, which 0 keeps): nearer pairs of a forward motion are
     /// left to the frontend's window. Default 0.
     pub min_gap: usize,
-    /// Keep only the proximity edges of revisits: pairs `(i, j)` the camera went farther
-    /// from in between, by this factor of their own frame distance ([`crate::graph`]); unset
-    /// keeps DROID's every candidate. Default unset.
+    /// Keep only the proximity edges of revisits: pairs `(i, j)` whose camera went farther
+    /// from `j` in between, by this factor of its motion from `j` to `i` (camera-centre
+    /// distance over `j`'s median depth, plus the rotation angle: [`crate::graph`]); unset
+    /// keeps DROID's every candidate. Default [`DEFAULT_REVISIT_FACTOR`]: on the dev suite
+    /// it keeps fr1/xyz's revisits and adds no edge on KITTI's forward motion, where DROID's
+    /// rule made KITTI 00 stereo 0.557 -> 0.708 m (`docs/defaults.md`).
     pub revisit_factor: Option<f64>,
     /// Keyframes between the periodic global passes during a run (each over the keyframes
     /// still in the buffer, like the final one); 0 runs the backend at the end only, as
@@ -498,15 +504,23 @@ impl Default for BackendConfig {
             radius: 2,
             nms: 3,
             max_factors_per_keyframe: 16,
-            proximity: false,
+            proximity: None,
             min_gap: 0,
-            revisit_factor: None,
+            revisit_factor: Some(DEFAULT_REVISIT_FACTOR),
             every: None,
         }
     }
 }
 
+/// Default [`BackendConfig::revisit_factor`].
+pub const DEFAULT_REVISIT_FACTOR: f64 = 1.5;
+
 impl BackendConfig {
+    /// Whether the global pass adds proximity edges in `mode` ([`Self::proximity`]).
+    pub fn proximity_for(&self, mode: SlamMode) -> bool {
+        self.proximity.unwrap_or(mode != SlamMode::Mono)
+    }
+
     /// Keyframes between periodic global passes for a keyframe buffer of `buffer`
     /// ([`Self::every`]); 0 means none.
     pub fn period(&self, buffer: usize) -> usize {
@@ -744,6 +758,7 @@ impl SlamConfig {
         let mut c = self.clone();
         c.system.frontend_iters = Some(frontend_iters(&self.system, mode));
         c.system.reuse_tol_cells = Some(reuse_tol_cells(&self.system, mode));
+        c.backend.proximity = Some(self.backend.proximity_for(mode));
         c
     }
 

@@ -1,6 +1,7 @@
 //! The global backend (DROID-SLAM §3.4, `droid_backend.py`): BA over every keyframe still in
 //! the buffer, the first of them fixed, with neighbourhood edges of `backend.radius`, plus
-//! DROID's proximity edges when `backend.proximity` is set ([`proximity_pairs`]), for
+//! proximity edges when `backend.proximity` is on for the mode (by default the revisits
+//! among DROID's, `backend.revisit_factor`; [`proximity_pairs`]), for
 //! `system.backend_iters` update rounds on the on-the-fly correlation. A pass runs at the end of
 //! the run, and every [`crate::config::BackendConfig::period`] keyframes during it (default
 //! half the keyframe buffer, so that every keyframe takes part in one before it is frozen).
@@ -48,7 +49,7 @@ impl Backend {
         let n = video.len();
         let first_active = video.first_active();
         if n - first_active >= 2 && setup.tuning.backend_iters > 0 {
-            let proximity = if setup.config.backend.proximity {
+            let proximity = if setup.config.backend.proximity_for(setup.mode) {
                 self.proximity_pairs(setup, video, first_active, n)?
             } else {
                 Vec::new()
@@ -106,10 +107,13 @@ impl Backend {
 }
 
 /// DROID's proximity edges (`add_proximity_factors`, [`crate::graph`]) over keyframes
-/// `start..end`: non-neighbour pairs by increasing frame distance below `thresh_px`, with
+/// `start..end`: non-neighbour pairs by increasing frame distance below `thresh_px` (with
+/// `backend.revisit_factor`, only revisits by [`KeyframeBuffer::pose_motion`]), with
 /// non-maximum suppression `nms` around the temporal neighbours within `radius`, at most
-/// `budget` edges in all. Both directions of each accepted pair are returned; the temporal
-/// neighbours are left to the caller.
+/// `budget` edges in all. Both directions of each accepted pair are returned, nothing nearer
+/// than `radius + 2` keyframes: the caller has the neighbourhood of `radius` (DROID's rule also
+/// adds the pairs `radius + 1` apart, which on KITTI's forward motion made the global pass
+/// worse: `docs/defaults.md`).
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn proximity_pairs(
     setup: &Setup,
@@ -129,13 +133,23 @@ pub(crate) fn proximity_pairs(
     params.min_gap = setup.config.backend.min_gap;
     params.revisit_factor = setup.config.backend.revisit_factor;
     let distance = |i: usize, j: usize| video.frame_distance(setup, i, j);
+    let depths: Vec<f64> = (0..end)
+        .map(|k| {
+            if k < start {
+                0.0
+            } else {
+                video.median_depth(k)
+            }
+        })
+        .collect();
+    let motion = |j: usize, k: usize| video.pose_motion(j, k, depths[j]);
     graph
-        .add_proximity_factors(&params, &distance)
+        .add_proximity_factors_with(&params, &distance, Some(&motion))
         .map_err(|e| SlamError::Input(format!("proximity graph: {e}")))?;
     Ok(graph
         .edges()
         .iter()
-        .filter(|e| e.ii != e.jj && e.ii.abs_diff(e.jj) > radius.max(1))
+        .filter(|e| e.ii != e.jj && e.ii.abs_diff(e.jj) > radius + 1)
         .map(|e| (e.ii, e.jj))
         .collect())
 }

@@ -211,6 +211,32 @@ impl KeyframeBuffer {
         (count * 4 >= gw * gh).then(|| sum / count as f64)
     }
 
+    /// Median depth of keyframe `k`'s known cells, metres (1 without any).
+    pub fn median_depth(&self, k: usize) -> f64 {
+        let kf = &self.keyframes[k];
+        let mut d: Vec<f64> = kf
+            .disp
+            .iter()
+            .zip(&kf.known)
+            .filter(|(d, k)| **k && **d > 0.0)
+            .map(|(d, _)| 1.0 / d)
+            .collect();
+        if d.is_empty() {
+            return 1.0;
+        }
+        let mid = d.len() / 2;
+        *d.select_nth_unstable_by(mid, f64::total_cmp).1
+    }
+
+    /// The motion from keyframe `j` to `k` as one number: the distance between their camera
+    /// centres over `depth_j` (keyframe `j`'s median depth) plus the angle of their relative
+    /// rotation, radians; the angle a scene point at `depth_j` moves by, roughly.
+    pub fn pose_motion(&self, j: usize, k: usize, depth_j: f64) -> f64 {
+        let j_from_k =
+            self.keyframes[j].cam_from_world * self.keyframes[k].cam_from_world.inverse();
+        j_from_k.translation.length() / depth_j.max(1e-6) + j_from_k.rotation.angle()
+    }
+
     /// DROID's frame distance of keyframes `i`, `j` (see the module docs); infinite when
     /// either direction is unobservable.
     pub fn frame_distance(&self, setup: &Setup, i: usize, j: usize) -> f64 {
