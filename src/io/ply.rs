@@ -133,7 +133,7 @@ impl Scalar {
 
 /// Reads a binary little-endian PLY point cloud (see the module docs).
 pub fn read_ply(path: &Path) -> Result<PointCloud, DatasetError> {
-    let bytes = std::fs::read(path).map_err(|source| DatasetError::Io {
+    let bytes = crate::fsutil::read_regular(path).map_err(|source| DatasetError::Io {
         path: path.to_path_buf(),
         source,
     })?;
@@ -235,7 +235,9 @@ pub fn decode_ply(bytes: &[u8], source: &Path) -> Result<PointCloud, DatasetErro
         _ => None,
     };
     let body = &bytes[pos..];
-    if body.len() < n * stride {
+    // A count the data cannot hold is refused before anything is sized by it (so a huge
+    // count neither overflows nor allocates).
+    if n.checked_mul(stride).is_none_or(|need| body.len() < need) {
         return Err(err(
             line_no,
             format!(
@@ -259,4 +261,35 @@ pub fn decode_ply(bytes: &[u8], source: &Path) -> Result<PointCloud, DatasetErro
         });
     }
     Ok(cloud)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn header(count: &str) -> Vec<u8> {
+        format!(
+            "ply\nformat binary_little_endian 1.0\nelement vertex {count}\nproperty float x\n\
+             property float y\nproperty float z\nend_header\n"
+        )
+        .into_bytes()
+    }
+
+    #[test]
+    fn a_vertex_count_beyond_the_data_is_an_error_not_an_overflow() {
+        for count in ["18446744073709551615", "1537228672809129302", "2"] {
+            let mut bytes = header(count);
+            bytes.extend_from_slice(&[0u8; 12]);
+            let e = decode_ply(&bytes, Path::new("cloud.ply")).unwrap_err();
+            let msg = e.to_string();
+            assert!(
+                msg.contains("cloud.ply") && msg.contains("truncated"),
+                "{msg}"
+            );
+        }
+        let mut bytes = header("1");
+        bytes.extend_from_slice(&[0u8; 12]);
+        let cloud = decode_ply(&bytes, Path::new("cloud.ply")).unwrap();
+        assert_eq!(cloud.points, vec![[0.0; 3]]);
+    }
 }
