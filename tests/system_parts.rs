@@ -445,6 +445,25 @@ fn config_unknown_key_names_key_and_file() {
 }
 
 #[test]
+fn config_out_of_range_value_in_a_file_names_the_file_and_the_field() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("range.toml");
+    for text in ["[input]\nreadout_s = inf\n", "[backend]\nthresh_px = 0\n"] {
+        std::fs::write(&path, text).unwrap();
+        let e = SlamConfig::from_toml_file(&path, Preset::Droid).unwrap_err();
+        let msg = e.to_string();
+        assert!(matches!(e, ConfigError::InvalidInFile { .. }), "{msg}");
+        assert!(msg.contains("range.toml"), "{msg}");
+        let field = if text.contains("readout") {
+            "input.readout_s"
+        } else {
+            "backend.thresh_px"
+        };
+        assert!(msg.contains(field), "{msg}");
+    }
+}
+
+#[test]
 fn config_commented_toml_round_trips_for_every_preset_and_mode() {
     for p in Preset::ALL {
         for c in [

@@ -125,6 +125,14 @@ pub enum ConfigError {
         /// The value given.
         got: String,
     },
+    /// A value of a config file is out of range: [`ConfigError::Invalid`] with the file.
+    #[error("config file {file}: {error}")]
+    InvalidInFile {
+        /// The file.
+        file: String,
+        /// The [`ConfigError::Invalid`] it gave.
+        error: Box<ConfigError>,
+    },
     /// An unknown preset name.
     #[error("unknown preset `{name}`: expected one of droid, tum, euroc, kitti")]
     UnknownPreset {
@@ -715,11 +723,18 @@ impl SlamConfig {
     /// A preset overlaid with a TOML file (see the module docs).
     pub fn from_toml_file(path: &Path, preset: Preset) -> Result<Self, ConfigError> {
         let file = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
-            file: file.clone(),
-            source,
-        })?;
-        overlay::overlay(preset.config(), &text, &file)
+        let text =
+            crate::fsutil::read_regular_to_string(path).map_err(|source| ConfigError::Read {
+                file: file.clone(),
+                source,
+            })?;
+        overlay::overlay(preset.config(), &text, &file).map_err(|e| match e {
+            ConfigError::Invalid { .. } => ConfigError::InvalidInFile {
+                file,
+                error: Box::new(e),
+            },
+            other => other,
+        })
     }
 
     /// This configuration as TOML.
