@@ -1,8 +1,79 @@
-//! Filesystem helpers: atomic writes, so that a crash never leaves a half-written output, and
-//! output sets staged in a hidden folder and moved into place together ([`StagedDir`]).
+//! Filesystem helpers: reads that refuse what is not a regular file ([`open_regular`]), atomic
+//! writes, so that a crash never leaves a half-written output, and output sets staged in a
+//! hidden folder and moved into place together ([`StagedDir`]).
 
-use std::io::Write;
+use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
+
+/// What a file type is when it is not a regular file (`None` for a regular file).
+pub fn non_regular_kind(file_type: &std::fs::FileType) -> Option<&'static str> {
+    if file_type.is_file() {
+        return None;
+    }
+    if file_type.is_dir() {
+        return Some("a directory");
+    }
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::FileTypeExt;
+        if file_type.is_fifo() {
+            return Some("a FIFO");
+        }
+        if file_type.is_socket() {
+            return Some("a socket");
+        }
+        if file_type.is_char_device() || file_type.is_block_device() {
+            return Some("a device");
+        }
+    }
+    Some("something other than a file")
+}
+
+/// Opens `path` for reading when it is a regular file (or a link to one). Anything else (a
+/// directory, a FIFO, a socket, a device) is an [`std::io::ErrorKind::InvalidInput`] error
+/// that says what it is, so that a reader never blocks on a FIFO without a writer nor reads a
+/// directory. On unix the file is opened non-blocking and checked with `fstat` (no race
+/// between the check and the open); reads of a regular file are not affected by the flag.
+pub fn open_regular(path: &Path) -> std::io::Result<std::fs::File> {
+    let mut options = std::fs::OpenOptions::new();
+    options.read(true);
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::OpenOptionsExt;
+        options.custom_flags(libc::O_NONBLOCK);
+    }
+    #[cfg(not(unix))]
+    check_regular(&std::fs::metadata(path)?)?;
+    let file = options.open(path)?;
+    check_regular(&file.metadata()?)?;
+    Ok(file)
+}
+
+fn check_regular(meta: &std::fs::Metadata) -> std::io::Result<()> {
+    match non_regular_kind(&meta.file_type()) {
+        None => Ok(()),
+        Some(kind) => Err(std::io::Error::new(
+            std::io::ErrorKind::InvalidInput,
+            format!("expected a regular file, found {kind}"),
+        )),
+    }
+}
+
+/// Reads the whole regular file `path` (see [`open_regular`]).
+pub fn read_regular(path: &Path) -> std::io::Result<Vec<u8>> {
+    let mut file = open_regular(path)?;
+    let mut bytes = Vec::new();
+    file.read_to_end(&mut bytes)?;
+    Ok(bytes)
+}
+
+/// Reads the whole regular file `path` as UTF-8 text (see [`open_regular`]).
+pub fn read_regular_to_string(path: &Path) -> std::io::Result<String> {
+    let mut file = open_regular(path)?;
+    let mut text = String::new();
+    file.read_to_string(&mut text)?;
+    Ok(text)
+}
 
 /// Writes a file atomically: the content goes to a temporary file beside `path`, is flushed and
 /// synced, then renamed over `path`. Readers see either the old file or the whole new one.

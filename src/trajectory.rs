@@ -292,7 +292,7 @@ fn check_increasing(
 }
 
 fn read_text(path: &Path) -> Result<String, TrajectoryError> {
-    std::fs::read_to_string(path).map_err(|source| TrajectoryError::Io {
+    crate::fsutil::read_regular_to_string(path).map_err(|source| TrajectoryError::Io {
         path: path.to_path_buf(),
         source,
     })

@@ -409,7 +409,7 @@ pub fn open(dir: &Path, options: &LoadOptions) -> Result<SequenceDataset, Datase
     let cam0_from_rect = rect.left_from_rect_l();
     let gt_tum = root.join(GT_TUM_PATH);
     let gt_state = mav0.join(GT_STATE_PATH);
-    let (world_from_cam0, ground_truth_unusable) = if gt_tum.is_file() {
+    let (world_from_cam0, ground_truth_unusable) = if gt_tum.exists() {
         read_ground_truth(&gt_tum, || Trajectory::read_tum(&gt_tum))
     } else {
         read_ground_truth(&gt_state, || {

@@ -12,7 +12,8 @@ use super::image_io::image_dimensions;
 use super::preprocess::{Calibration, RadTan};
 use super::sequence::{SequenceDataset, SequenceParts, SourceFrame, SourceGeometry};
 use super::{
-    DatasetError, LoadOptions, dir_name, parse_f64_fields, parse_f64_token, read_text, require_dir,
+    DatasetError, LoadOptions, dir_name, optional_file, parse_f64_fields, parse_f64_token,
+    read_text, require_dir,
 };
 use crate::geometry::Intrinsics;
 use std::path::{Path, PathBuf};
@@ -62,7 +63,9 @@ pub fn parse_calib(path: &Path) -> Result<Calibration, DatasetError> {
     })
 }
 
-/// Image files of a directory, sorted by name.
+/// Image files of a directory, sorted by name: every entry with an image extension, so that
+/// one that is not a regular file (a FIFO, a directory, a dangling link) is refused, naming
+/// it, when it is read, instead of being skipped in silence.
 pub fn list_images(dir: &Path) -> Result<Vec<PathBuf>, DatasetError> {
     let entries = std::fs::read_dir(dir).map_err(|source| DatasetError::Io {
         path: dir.to_path_buf(),
@@ -79,7 +82,7 @@ pub fn list_images(dir: &Path) -> Result<Vec<PathBuf>, DatasetError> {
             .extension()
             .map(|x| x.to_string_lossy().to_ascii_lowercase())
             .is_some_and(|x| IMAGE_EXTENSIONS.contains(&x.as_str()));
-        if is_image && p.is_file() {
+        if is_image {
             out.push(p);
         }
     }
@@ -133,7 +136,7 @@ pub fn open(dir: &Path, options: &LoadOptions) -> Result<SequenceDataset, Datase
         ),
     };
     let ts_path = dir.join("timestamps.txt");
-    let stamps = if ts_path.is_file() {
+    let stamps = if optional_file(&ts_path)? {
         let s = parse_timestamps(&ts_path)?;
         if s.len() != images.len() {
             return Err(DatasetError::Association {

@@ -14,7 +14,7 @@ use std::path::Path;
 fn open_reader(
     path: &Path,
 ) -> Result<ImageReader<std::io::BufReader<std::fs::File>>, DatasetError> {
-    if !path.is_file() {
+    if std::fs::metadata(path).is_err() {
         return Err(DatasetError::Missing {
             path: path.to_path_buf(),
             what: "image file".into(),
@@ -24,10 +24,13 @@ fn open_reader(
         path: path.to_path_buf(),
         source,
     };
-    ImageReader::open(path)
-        .map_err(io_err)?
-        .with_guessed_format()
-        .map_err(io_err)
+    let file = crate::fsutil::open_regular(path).map_err(io_err)?;
+    // As `ImageReader::open`: the extension's format unless the content says otherwise.
+    let mut reader = ImageReader::new(std::io::BufReader::new(file));
+    if let Ok(format) = image::ImageFormat::from_path(path) {
+        reader.set_format(format);
+    }
+    reader.with_guessed_format().map_err(io_err)
 }
 
 /// Decodes any supported image file.

@@ -23,8 +23,8 @@ use super::folder::{list_images, parse_timestamps};
 use super::image_io::image_dimensions;
 use super::sequence::{SequenceDataset, SequenceParts, SourceFrame, SourceGeometry};
 use super::{
-    DatasetError, LoadOptions, dir_name, parse_f64_fields, read_ground_truth, read_text,
-    require_dir,
+    DatasetError, LoadOptions, dir_name, optional_file, parse_f64_fields, read_ground_truth,
+    read_text, require_dir,
 };
 use crate::Trajectory;
 use crate::geometry::Intrinsics;
@@ -191,7 +191,7 @@ pub fn open(dir: &Path, options: &LoadOptions) -> Result<SequenceDataset, Datase
         });
     }
     let times_path = dir.join("times.txt");
-    let stamps = if times_path.is_file() {
+    let stamps = if optional_file(&times_path)? {
         let s = parse_timestamps(&times_path)?;
         if s.len() != left.len() {
             return Err(DatasetError::Association {

@@ -554,7 +554,9 @@ pub(crate) fn read_ground_truth<E: std::fmt::Display>(
     path: &Path,
     read: impl FnOnce() -> Result<Trajectory, E>,
 ) -> (Option<Trajectory>, Option<String>) {
-    if !path.is_file() {
+    // Only an absent file means "no ground truth"; a directory or FIFO in its place is read,
+    // and refused, like any other file that cannot be used.
+    if matches!(std::fs::metadata(path), Err(e) if e.kind() == std::io::ErrorKind::NotFound) {
         return (None, None);
     }
     match read() {
@@ -575,7 +577,28 @@ pub(crate) fn require_dir(path: &Path, what: &str) -> Result<(), DatasetError> {
     }
 }
 
-/// Reads a whole text file.
+/// Whether the optional file `path` is there: false when nothing is at the path, true for a
+/// regular file (or a link to one), and an error naming it for anything else (a directory, a
+/// FIFO), which would otherwise pass silently for a missing file.
+pub(crate) fn optional_file(path: &Path) -> Result<bool, DatasetError> {
+    let io_err = |source| DatasetError::Io {
+        path: path.to_path_buf(),
+        source,
+    };
+    match std::fs::metadata(path) {
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(false),
+        Err(e) => Err(io_err(e)),
+        Ok(meta) => match crate::fsutil::non_regular_kind(&meta.file_type()) {
+            None => Ok(true),
+            Some(kind) => Err(io_err(std::io::Error::new(
+                std::io::ErrorKind::InvalidInput,
+                format!("expected a regular file, found {kind}"),
+            ))),
+        },
+    }
+}
+
+/// Reads a whole text file (a regular one: see [`crate::fsutil::open_regular`]).
 pub(crate) fn read_text(path: &Path) -> Result<String, DatasetError> {
     if !path.exists() {
         return Err(DatasetError::Missing {
@@ -583,7 +606,7 @@ pub(crate) fn read_text(path: &Path) -> Result<String, DatasetError> {
             what: "file".into(),
         });
     }
-    std::fs::read_to_string(path).map_err(|source| DatasetError::Io {
+    crate::fsutil::read_regular_to_string(path).map_err(|source| DatasetError::Io {
         path: path.to_path_buf(),
         source,
     })

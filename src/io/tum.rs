@@ -26,7 +26,8 @@ use super::image_io::image_dimensions;
 use super::preprocess::{Calibration, RadTan};
 use super::sequence::{SequenceDataset, SequenceParts, SourceFrame, SourceGeometry};
 use super::{
-    DatasetError, LoadOptions, dir_name, parse_f64_token, read_ground_truth, read_text, require_dir,
+    DatasetError, LoadOptions, dir_name, optional_file, parse_f64_token, read_ground_truth,
+    read_text, require_dir,
 };
 use crate::Trajectory;
 use crate::geometry::Intrinsics;
@@ -178,7 +179,7 @@ pub fn open(dir: &Path, options: &LoadOptions) -> Result<SequenceDataset, Datase
         });
     }
     let depth_list = dir.join("depth.txt");
-    let depth = if depth_list.is_file() {
+    let depth = if optional_file(&depth_list)? {
         Some(parse_file_list(&read_text(&depth_list)?, &depth_list, dir)?)
     } else {
         None
@@ -235,7 +236,7 @@ pub fn open(dir: &Path, options: &LoadOptions) -> Result<SequenceDataset, Datase
             size,
         )?;
         (c, size)
-    } else if calib_file.is_file() {
+    } else if optional_file(&calib_file)? {
         let c = parse_calib(&calib_file)?;
         let size = image_dimensions(&frames[0].left)?;
         check_intrinsics(&calib_file, "fx fy cx cy", &c.intrinsics, size)?;

@@ -186,10 +186,11 @@ impl Manifest {
         } else {
             path.to_path_buf()
         };
-        let text = std::fs::read_to_string(&file).map_err(|e| NetError::Manifest {
-            path: file.clone(),
-            message: format!("cannot read it: {e}"),
-        })?;
+        let text =
+            crate::fsutil::read_regular_to_string(&file).map_err(|e| NetError::Manifest {
+                path: file.clone(),
+                message: format!("cannot read it: {e}"),
+            })?;
         Self::parse(&text, &file)
     }
 

@@ -244,7 +244,7 @@ impl NetSession {
     ) -> Result<Self, NetError> {
         let env = super::runtime::environment()?;
         let model = entry.name.clone();
-        let bytes = std::fs::read(path).map_err(|e| NetError::ModelFile {
+        let bytes = crate::fsutil::read_regular(path).map_err(|e| NetError::ModelFile {
             model: model.clone(),
             path: path.to_path_buf(),
             message: format!("cannot read it: {e}"),

@@ -57,11 +57,21 @@ impl OnnxDepthModel {
     pub fn from_file(path: &Path) -> Result<Self, PriorError> {
         let dir = path.parent().unwrap_or_else(|| Path::new("."));
         let manifest_path = dir.join(crate::net::manifest::MANIFEST_FILE);
-        if !path.is_file() {
-            return Err(PriorError::Input(format!(
-                "{}: no such model file",
-                path.display()
-            )));
+        match std::fs::metadata(path) {
+            Err(_) => {
+                return Err(PriorError::Input(format!(
+                    "{}: no such model file",
+                    path.display()
+                )));
+            }
+            Ok(meta) => {
+                if let Some(kind) = crate::fsutil::non_regular_kind(&meta.file_type()) {
+                    return Err(PriorError::Input(format!(
+                        "{}: expected a model file, found {kind}",
+                        path.display()
+                    )));
+                }
+            }
         }
         let manifest = Manifest::load(&manifest_path)?;
         let file_name = path.file_name().map(|f| f.to_os_string());
