@@ -1,5 +1,5 @@
 // corr_alt.wgsl: the on-the-fly ("alternate") correlation lookup (DROID-SLAM §3.1): the volume
-// is never stored; each window cell is <f_i(p), pool_k(f_j)(cell)> / sqrt(D), correlated
+// is never stored; each window cell is s · <f_i(p), pool_k(f_j)(cell)>, correlated
 // directly with the 2 × 2-cascade average-pooled target features.
 //
 // Host: src/corr/gpu.rs (GpuCorr). Two entry points sharing CorrAltParams:
@@ -39,7 +39,7 @@ struct CorrAltParams {
     channels: u32,
     // First channel of level k.
     chan_offset: u32,
-    // 1 / sqrt(D).
+    // The maps' correlation scale s (1 / sqrt(D) by default).
     scale: f32,
     // 1 / 2^k.
     inv_scale: f32,
@@ -84,7 +84,7 @@ fn corr_pool_fmap(@builtin(global_invocation_id) gid: vec3<u32>,
     fpyr[fbase + params.dst_offset + cell * d4 + ch] = v;
 }
 
-// <f_i(p), pool_k(f_j)(x, y)> / sqrt(D), 0 outside the level.
+// s · <f_i(p), pool_k(f_j)(x, y)>, 0 outside the level.
 fn corr_cell(a_base: u32, b_frame: u32, x: i32, y: i32) -> f32 {
     if (x < 0 || y < 0 || x >= i32(params.w2) || y >= i32(params.h2)) {
         return 0.0;

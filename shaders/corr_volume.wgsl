@@ -1,4 +1,4 @@
-// corr_volume.wgsl: all-pairs correlation volume C = F_i F_jᵀ / sqrt(D) for a chunk of edges
+// corr_volume.wgsl: all-pairs correlation volume C = s · F_i F_jᵀ for a chunk of edges
 // (DROID-SLAM §3.1), register-blocked: each invocation computes a BLOCK × BLOCK (4 × 4) block
 // of C from vec4 loads along D; a workgroup covers (WG_X · 4) columns × (WG_Y · 4) rows.
 //

@@ -1,4 +1,4 @@
-// corr_volume_tex.wgsl: all-pairs correlation volume C = F_i F_jᵀ / sqrt(D) for a chunk of
+// corr_volume_tex.wgsl: all-pairs correlation volume C = s · F_i F_jᵀ for a chunk of
 // edges (DROID-SLAM §3.1), tuned for CPU adapters (lavapipe / llvmpipe), which run the
 // invocations of a workgroup as SIMD lanes (8 with AVX2).
 //

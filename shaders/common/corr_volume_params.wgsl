@@ -11,7 +11,7 @@ struct CorrVolumeParams {
     dim4: u32,
     // Output words per volume row (P for f32, ceil(P / 2) for packed f16).
     row_words: u32,
-    // 1 / sqrt(D).
+    // The correlation scale s (1 / sqrt(D) by default).
     scale: f32,
     pad0: u32,
     pad1: u32,

@@ -1,6 +1,6 @@
 //! CPU correlation backend: the volume through faer's GEMM, pooling and lookup on rayon.
 //!
-//! - Volume: per edge, `C = F_i F_jᵀ · (1/sqrt(D))` with `F_i, F_j` viewed as row-major
+//! - Volume: per edge, `C = F_i F_jᵀ · s` (the maps' scale, `1/sqrt(D)` by default) with `F_i, F_j` viewed as row-major
 //!   `[H·W, D]` matrices and `C` as a row-major `[H·W, H·W]` matrix; the scale is folded into
 //!   the GEMM's `alpha`, so no pass over the output follows. faer parallelises each GEMM
 //!   (`Par::rayon(0)`: rayon's pool).
@@ -15,7 +15,7 @@
 //!   latency), and the default radius gets a fixed-size, vectorised interpolation. Every path
 //!   evaluates the same expressions in the same order, so all give the same bits (tested).
 //! - VJP: fused per pixel (values and Jacobian on the stack), no `[E, H, W, C, 2]` array.
-//! - Alternate path: the same gather, but each cell is `<f_i(p), pool_k(f_j)(cell)> / sqrt(D)`
+//! - Alternate path: the same gather, but each cell is `s · <f_i(p), pool_k(f_j)(cell)>`
 //!   computed on the fly from the average-pooled target features (compute-bound: `(2r + 2)²`
 //!   dot products of length D per pixel and level).
 //!

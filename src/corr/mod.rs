@@ -5,11 +5,25 @@
 //! (channel-last f32, `D` a multiple of [`FEATURE_DIM_MULTIPLE`], 1/8 image resolution):
 //!
 //! ```text
-//! C_ij(u1, v1, u2, v2) = <f_i(u1, v1), f_j(u2, v2)> / sqrt(D)
+//! C_ij(u1, v1, u2, v2) = s · <f_i(u1, v1), f_j(u2, v2)>
 //! ```
 //!
 //! stored per edge as a `[H·W, H·W]` row-major matrix (row: pixel `v1·W + u1` of frame i,
-//! column: pixel `v2·W + u2` of frame j), i.e. the GEMM `F_i F_jᵀ / sqrt(D)`.
+//! column: pixel `v2·W + u2` of frame j), i.e. the GEMM `s · F_i F_jᵀ`.
+//!
+//! ## Scale
+//! The scale `s` is the feature maps' ([`FeatureMaps::with_scale`], [`CorrScale`]):
+//! - `1/√D` ([`CorrScale::InverseSqrtDim`], the default): the weight-free operator's, on its
+//!   unit-length descriptors, so that `√D · C` is a cosine;
+//! - `1/16` ([`CorrScale::Droid`]) for DROID-SLAM's learned operator, the scale its weights
+//!   were trained with: `droid_slam/modules/corr.py`, `CorrBlock.corr`, divides both feature
+//!   maps by 4 before the product (`fmap1 = fmap1.reshape(batch*num, dim, ht*wd) / 4.0`, the
+//!   same for `fmap2`, then `torch.matmul(fmap1.transpose(1,2), fmap2)`), and the on-the-fly
+//!   kernel (`src/altcorr_kernel.cu`, `corr_forward_kernel`) divides each feature by `4.0`
+//!   too. Dividing by a power of two is exact in binary floating point, so `(a/4)·(b/4)`
+//!   summed equals `(Σ a·b)/16` bit for bit (barring subnormals): densa multiplies the dot
+//!   product by `1/16` once. For DROID's `D = 128` this is `1/√128 · √128/16 ≈ 0.707` times
+//!   the default scale.
 //!
 //! ## Pyramid
 //! Level 0 is the volume; level `k ≥ 1` average-pools the last two dims of level `k − 1` with
@@ -218,6 +232,40 @@ pub struct FeatureMaps<'a> {
     h: usize,
     w: usize,
     d: usize,
+    scale: CorrScale,
+}
+
+/// DROID-SLAM divides each feature map by this before correlating them
+/// (`droid_slam/modules/corr.py`, `CorrBlock.corr`; `src/altcorr_kernel.cu`).
+pub const DROID_FEATURE_DIVISOR: f32 = 4.0;
+
+/// How the dot products of a correlation volume are scaled (see the module docs).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum CorrScale {
+    /// `1/√D`: the weight-free operator's (its descriptors have unit length).
+    #[default]
+    InverseSqrtDim,
+    /// `1/16`: DROID-SLAM's, both maps divided by [`DROID_FEATURE_DIVISOR`] (what the learned
+    /// operator's weights were trained with).
+    Droid,
+}
+
+impl CorrScale {
+    /// The factor for `d`-dimensional features.
+    pub fn factor(self, d: usize) -> f32 {
+        match self {
+            Self::InverseSqrtDim => 1.0 / (d as f32).sqrt(),
+            Self::Droid => 1.0 / (DROID_FEATURE_DIVISOR * DROID_FEATURE_DIVISOR),
+        }
+    }
+
+    /// The factor in f64 (for the reference).
+    pub fn factor_f64(self, d: usize) -> f64 {
+        match self {
+            Self::InverseSqrtDim => 1.0 / (d as f64).sqrt(),
+            Self::Droid => 1.0 / f64::from(DROID_FEATURE_DIVISOR * DROID_FEATURE_DIVISOR),
+        }
+    }
 }
 
 impl<'a> FeatureMaps<'a> {
@@ -250,7 +298,14 @@ impl<'a> FeatureMaps<'a> {
             h,
             w,
             d,
+            scale: CorrScale::default(),
         })
+    }
+
+    /// The same maps correlated with `scale` (default [`CorrScale::InverseSqrtDim`]).
+    pub fn with_scale(mut self, scale: CorrScale) -> Self {
+        self.scale = scale;
+        self
     }
 
     /// Wraps one `[H, W, D]` map per frame (`h · w · d` values each); the same shape rules
@@ -270,7 +325,13 @@ impl<'a> FeatureMaps<'a> {
                 got: format!("{} values", m.len()),
             });
         }
-        Ok(Self { maps, h, w, d })
+        Ok(Self {
+            maps,
+            h,
+            w,
+            d,
+            scale: CorrScale::default(),
+        })
     }
 
     fn check_shape(h: usize, w: usize, d: usize) -> Result<(), CorrError> {
@@ -321,9 +382,14 @@ impl<'a> FeatureMaps<'a> {
         self.maps[f]
     }
 
-    /// `1 / sqrt(D)`, the correlation scale.
+    /// The correlation scale `s` (`1/√D` unless set with [`Self::with_scale`]).
     pub fn scale(&self) -> f32 {
-        1.0 / (self.d as f32).sqrt()
+        self.scale.factor(self.d)
+    }
+
+    /// Which correlation scale the maps carry.
+    pub fn scale_kind(&self) -> CorrScale {
+        self.scale
     }
 
     /// Checks that every edge names existing frames.

@@ -32,7 +32,7 @@ pub fn build(
     fmaps.check_edges(edges)?;
     let (h, w, d) = (fmaps.h(), fmaps.w(), fmaps.d());
     let hw = h * w;
-    let scale = 1.0 / (d as f64).sqrt();
+    let scale = fmaps.scale_kind().factor_f64(d);
     let mut level0 = vec![0.0f64; edges.len() * hw * hw];
     for (e, edge) in edges.iter().enumerate() {
         let (fi, fj) = (fmaps.frame(edge.i), fmaps.frame(edge.j));

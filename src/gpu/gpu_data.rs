@@ -381,7 +381,7 @@ pub struct CorrVolumeParams {
     pub dim4: u32,
     /// Output words per volume row (P for f32, ceil(P / 2) for packed f16).
     pub row_words: u32,
-    /// 1 / sqrt(D).
+    /// The correlation scale s (1 / sqrt(D) by default).
     pub scale: f32,
     /// Padding.
     pub pad0: u32,
@@ -469,7 +469,7 @@ pub struct CorrAltParams {
     pub channels: u32,
     /// First output channel of level k.
     pub chan_offset: u32,
-    /// 1 / sqrt(D).
+    /// The correlation scale s (1 / sqrt(D) by default).
     pub scale: f32,
     /// 1 / 2^k.
     pub inv_scale: f32,

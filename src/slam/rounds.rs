@@ -176,7 +176,8 @@ impl Rounds {
         self.operator.pixelwise() && setup.reuse_tol_cells() > 0.0
     }
 
-    /// The correlation's view of `maps` (one per frame, in order), borrowed, not copied.
+    /// The correlation's view of `maps` (one per frame, in order), borrowed, not copied, at
+    /// the operator's correlation scale.
     pub fn feature_maps<'a>(
         &self,
         setup: &Setup,
@@ -187,7 +188,8 @@ impl Rounds {
             setup.gh,
             setup.gw,
             self.feature_dim,
-        )?)
+        )?
+        .with_scale(self.operator.corr_scale()))
     }
 
     /// A correlation buffer of at least `len` values for one tracking or BA call (use

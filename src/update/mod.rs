@@ -153,6 +153,11 @@ pub trait UpdateOperator: Send {
     fn pixelwise(&self) -> bool {
         false
     }
+    /// The scale of the correlation this operator reads (default `1/√D`, the weight-free
+    /// descriptor's; DROID-SLAM's `1/16` for the learned operator, see [`crate::corr`]).
+    fn corr_scale(&self) -> crate::corr::CorrScale {
+        crate::corr::CorrScale::InverseSqrtDim
+    }
 }
 
 pub(crate) fn check_len(
