@@ -556,3 +556,296 @@ fn learned_operator_keeps_state_per_edge() {
         .unwrap_err();
     assert!(e.to_string().contains("learned"), "{e}");
 }
+
+/// DROID-SLAM's correlation features, written out here from its source rather than through
+/// densa's correlation: `droid_slam/modules/corr.py` (`CorrBlock`: `corr()` divides both maps
+/// by 4.0 before the all-pairs product, the pyramid average-pools the target dimensions 2×2
+/// (floor sizes) `num_levels = 4` times, the lookup samples level `k` at `coords / 2^k`) and
+/// `src/correlation_kernels.cu` (`corr_index_forward_kernel`: for `i, j` in `0..=2r+1` the cell
+/// `(floor(x) − r + i, floor(y) − r + j)`, 0 outside the map, spreads into the four outputs
+/// `[i−1 | i][j−1 | j]` with the bilinear weights; output channel `i·(2r+1) + j`, `i` the x
+/// offset). `f1`, `f2`: fnet's `[D, h, w]` maps; `coords`: `[h, w, 2]`; returns `[h, w, C]`.
+fn droid_corr_features(
+    f1: &[f32],
+    f2: &[f32],
+    (d, h, w): (usize, usize, usize),
+    coords: &[f32],
+    (levels, r): (usize, usize),
+) -> Vec<f64> {
+    let hw = h * w;
+    // corr[p][q] = <fmap1[:, p] / 4, fmap2[:, q] / 4>
+    let mut level: Vec<f64> = vec![0.0; hw * hw];
+    for p in 0..hw {
+        for q in 0..hw {
+            level[p * hw + q] = (0..d)
+                .map(|c| (f64::from(f1[c * hw + p]) / 4.0) * (f64::from(f2[c * hw + q]) / 4.0))
+                .sum();
+        }
+    }
+    let rd = 2 * r + 1;
+    let mut out = vec![0.0f64; hw * levels * rd * rd];
+    let (mut h2, mut w2) = (h, w);
+    for k in 0..levels {
+        for p in 0..hw {
+            let x = f64::from(coords[2 * p]) / f64::from(1u32 << k);
+            let y = f64::from(coords[2 * p + 1]) / f64::from(1u32 << k);
+            let (dx, dy) = (x - x.floor(), y - y.floor());
+            let o = &mut out[(p * levels + k) * rd * rd..(p * levels + k + 1) * rd * rd];
+            for i in 0..=rd {
+                for j in 0..=rd {
+                    let x1 = x.floor() as i64 - r as i64 + i as i64;
+                    let y1 = y.floor() as i64 - r as i64 + j as i64;
+                    if x1 < 0 || y1 < 0 || x1 >= w2 as i64 || y1 >= h2 as i64 {
+                        continue;
+                    }
+                    let s = level[p * h2 * w2 + y1 as usize * w2 + x1 as usize];
+                    if i > 0 && j > 0 {
+                        o[(i - 1) * rd + j - 1] += s * dx * dy;
+                    }
+                    if i > 0 && j < rd {
+                        o[(i - 1) * rd + j] += s * dx * (1.0 - dy);
+                    }
+                    if i < rd && j > 0 {
+                        o[i * rd + j - 1] += s * (1.0 - dx) * dy;
+                    }
+                    if i < rd && j < rd {
+                        o[i * rd + j] += s * (1.0 - dx) * (1.0 - dy);
+                    }
+                }
+            }
+        }
+        // F.avg_pool2d(corr, 2, stride=2) over the target dimensions.
+        let (nh, nw) = (h2 / 2, w2 / 2);
+        let mut next = vec![0.0f64; hw * nh * nw];
+        for p in 0..hw {
+            for y in 0..nh {
+                for x in 0..nw {
+                    let at = |yy: usize, xx: usize| level[p * h2 * w2 + yy * w2 + xx];
+                    next[p * nh * nw + y * nw + x] = (at(2 * y, 2 * x)
+                        + at(2 * y, 2 * x + 1)
+                        + at(2 * y + 1, 2 * x)
+                        + at(2 * y + 1, 2 * x + 1))
+                        / 4.0;
+                }
+            }
+        }
+        (level, h2, w2) = (next, nh, nw);
+    }
+    // [h, w, levels, rd, rd] is densa's channel order [h, w, C].
+    out
+}
+
+/// A textured test image of `w x h`, its texture shifted by `(sx, sy)` pixels.
+fn textured(w: u32, h: u32, sx: i32, sy: i32) -> image::RgbImage {
+    image::RgbImage::from_fn(w, h, |x, y| {
+        let (u, v) = (x as i32 + sx, y as i32 + sy);
+        let a = ((u * 7 + v * 13) as f32 * 0.21).sin() * 0.5 + 0.5;
+        let b = ((u * u + 3 * v) % 29) as f32 / 29.0;
+        image::Rgb([
+            (a * 255.0) as u8,
+            (b * 255.0) as u8,
+            ((a * b * 255.0) as u8).wrapping_add((u ^ v) as u8),
+        ])
+    })
+}
+
+/// The learned path correlates fnet's features at DROID-SLAM's scale: densa's correlation of
+/// the exported fnet's maps (the operator's [`densa::corr::CorrScale`], stored volume and
+/// on-the-fly lookup) equals DROID's formula computed here from the same maps, on the fixture
+/// images and on a larger pair (four non-empty levels), at coordinates with fractional parts,
+/// at the borders and outside the map. The weight-free operator keeps `1/√D`.
+#[test]
+fn learned_correlation_matches_droid_corr_on_fnet_features() {
+    use densa::corr::{CorrBackend, CorrConfig, CorrScale, CpuCorr, Edge, FeatureMaps};
+    use densa::update::{ClassicalConfig, ClassicalOperator, LearnedOperator, UpdateOperator};
+    if !common::ort_available() {
+        return;
+    }
+    let refs = references();
+    let mut fnet = FeatureNet::open(&manifest(), &SessionOptions::default()).unwrap();
+    let op =
+        LearnedOperator::new(UpdateNet::open(&manifest(), &SessionOptions::default()).unwrap());
+    assert_eq!(op.corr_scale(), CorrScale::Droid);
+    let classical = ClassicalOperator::new(ClassicalConfig::default()).unwrap();
+    assert_eq!(classical.corr_scale(), CorrScale::InverseSqrtDim);
+    let config = CorrConfig::default();
+    assert_eq!(
+        (config.levels, config.radius),
+        (4, 3),
+        "DROID's CorrBlock defaults"
+    );
+    let cpu = CpuCorr::new(config).unwrap();
+    let fixture = images(&refs["fnet.image_u8"]);
+    let pairs = [
+        (fixture[0].clone(), fixture[1].clone()),
+        (textured(128, 96, 0, 0), textured(128, 96, 5, -3)),
+    ];
+    for (a, b) in &pairs {
+        let out = fnet.run(&[a, b]).unwrap();
+        let (d, h, w) = (out.dim, out.height, out.width);
+        let hw = h * w;
+        let coords: Vec<f32> = (0..hw)
+            .flat_map(|p| {
+                let (x, y) = ((p % w) as f32, (p / w) as f32);
+                match p % 5 {
+                    0 => [x, y],
+                    1 => [x + 0.37, y - 0.81],
+                    2 => [x - 2.6, y + 1.25],
+                    3 => [-1.5 - x, y * 0.5],
+                    _ => [w as f32 + 0.75, h as f32 - 0.1 - y],
+                }
+            })
+            .collect();
+        let expected = droid_corr_features(
+            &out.data[..d * hw],
+            &out.data[d * hw..],
+            (d, h, w),
+            &coords,
+            (config.levels, config.radius),
+        );
+        let (m0, m1) = (out.feature_map(0).unwrap(), out.feature_map(1).unwrap());
+        let maps = FeatureMaps::from_frames(vec![&m0.data[..], &m1.data[..]], h, w, d)
+            .unwrap()
+            .with_scale(op.corr_scale());
+        let edges = [Edge::new(0, 1)];
+        let stored = cpu
+            .lookup(&cpu.build(&maps, &edges).unwrap(), &coords)
+            .unwrap();
+        let alt = cpu.lookup_alt(&maps, &edges, &coords).unwrap();
+        let peak = expected.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        assert!(peak > 0.1, "the features correlate ({peak})");
+        for (name, got) in [("volume", &stored), ("on the fly", &alt)] {
+            let err = got
+                .iter()
+                .zip(&expected)
+                .map(|(g, e)| (f64::from(*g) - e).abs())
+                .fold(0.0f64, f64::max);
+            println!("{w}x{h} {name}: max abs {err:.2e} (peak {peak:.3})");
+            assert!(
+                err <= 1e-5 * peak.max(1.0),
+                "{name}: {err} vs DROID's formula"
+            );
+        }
+        // The default scale would differ by √D / 16.
+        let default = cpu
+            .lookup_alt(
+                &FeatureMaps::from_frames(vec![&m0.data[..], &m1.data[..]], h, w, d).unwrap(),
+                &edges,
+                &coords,
+            )
+            .unwrap();
+        let ratio = (d as f64).sqrt() / 16.0;
+        for (g, e) in default
+            .iter()
+            .zip(&expected)
+            .filter(|(_, e)| e.abs() > 0.1 * peak)
+        {
+            assert!(
+                (f64::from(*g) * ratio - e).abs() <= 1e-4 * peak,
+                "{g} vs {e}"
+            );
+        }
+    }
+}
+
+/// The learned operator hands the update model DROID's inputs, built here independently:
+/// the source frame's cnet `net`/`inp`, the correlation channel-first, the motion features
+/// `[coords − grid; target − coords]` clamped to ±64 (a fresh edge's target is its
+/// reprojection), `ii`; and returns DROID's BA damping `0.2 · eta + 1e-7` and the weight
+/// zeroed where the reprojection is invalid.
+#[test]
+fn learned_operator_feeds_the_model_droids_inputs() {
+    use densa::corr::CorrConfig;
+    use densa::update::{EdgeFrames, LearnedOperator, UpdateInput, UpdateOperator};
+    if !common::ort_available() {
+        return;
+    }
+    let refs = references();
+    let imgs = images(&refs["fnet.image_u8"]);
+    let mut cnet = ContextNet::open(&manifest(), &SessionOptions::default()).unwrap();
+    let ctx = cnet.run(&[&imgs[0]]).unwrap();
+    let (h, w) = (ctx.height, ctx.width);
+    let hw = h * w;
+    let cc = CorrConfig::default();
+    let c = cc.channels();
+    let corr: Vec<f32> = (0..hw * c)
+        .map(|k| ((k * 53 % 97) as f32 / 97.0) - 0.4)
+        .collect();
+    // Flows beyond ±64 cells are clamped.
+    let coords: Vec<f32> = (0..hw)
+        .flat_map(|p| {
+            let (x, y) = ((p % w) as f32, (p / w) as f32);
+            if p % 7 == 3 {
+                [x + 100.0, y - 80.5]
+            } else {
+                [x + 0.3 * (p % 3) as f32, y - 0.45]
+            }
+        })
+        .collect();
+    let valid: Vec<bool> = (0..hw).map(|p| p % 11 != 4).collect();
+    let frames = [EdgeFrames {
+        source_id: 7,
+        target_id: 2,
+        target_right: false,
+        context: Some(&ctx),
+    }];
+    let input = UpdateInput {
+        edges: 1,
+        height: h,
+        width: w,
+        corr_config: cc,
+        feature_dim: 16,
+        corr: &corr,
+        coords: &coords,
+        valid: &valid,
+        stride: 8,
+        images: None,
+        edge_frames: Some(&frames),
+    };
+    let mut net = UpdateNet::open(&manifest(), &SessionOptions::default()).unwrap();
+    let mut op =
+        LearnedOperator::new(UpdateNet::open(&manifest(), &SessionOptions::default()).unwrap());
+    let got = op.update(&input).unwrap();
+
+    let mut corr_chw = vec![0.0f32; c * hw];
+    for p in 0..hw {
+        for ch in 0..c {
+            corr_chw[ch * hw + p] = corr[p * c + ch];
+        }
+    }
+    let mut flow = vec![0.0f32; 4 * hw];
+    for p in 0..hw {
+        let (x, y) = ((p % w) as f32, (p / w) as f32);
+        flow[p] = (coords[2 * p] - x).clamp(-64.0, 64.0);
+        flow[hw + p] = (coords[2 * p + 1] - y).clamp(-64.0, 64.0);
+        // target − coords = 0 for a fresh edge (flow[2 hw..] stays 0).
+    }
+    let want = net
+        .run(&UpdateNetInput {
+            edges: 1,
+            height: h,
+            width: w,
+            net: ctx.net_of(0).unwrap(),
+            inp: ctx.inp_of(0).unwrap(),
+            corr: &corr_chw,
+            flow: &flow,
+            ii: &[7],
+        })
+        .unwrap();
+    assert_eq!(got.delta, want.delta);
+    for p in 0..hw {
+        for k in 0..2 {
+            let expect = if valid[p] {
+                want.weight[2 * p + k]
+            } else {
+                0.0
+            };
+            assert_eq!(got.weight[2 * p + k], expect, "weight at {p}");
+        }
+        let eta = 0.2 * want.eta[p] + 1e-7;
+        assert!(
+            (got.eta[p] - eta).abs() <= 1e-7 * eta.max(1.0),
+            "eta at {p}"
+        );
+    }
+}

@@ -3,8 +3,10 @@
 //!
 //! Manifest contract (`droid_fnet`): input `image` `[batch, 3, height, width]` f32, normalised
 //! with the entry's `normalization`; output `fmap` `[batch, F, height/8, width/8]` f32 with
-//! `F` fixed in the manifest. The features are not normalised (DROID-SLAM correlates them as
-//! they are, scaled by `1/√F`, which [`crate::corr`] does).
+//! `F` fixed in the manifest. The features are not normalised: DROID-SLAM divides each map by
+//! 4 and correlates them as they are (`droid_slam/modules/corr.py`, `CorrBlock.corr`), a dot
+//! product scale of `1/16` whatever `F` is, which [`crate::corr`] applies on the learned path
+//! ([`crate::corr::CorrScale::Droid`]).
 
 use super::manifest::{Manifest, Normalization};
 use super::session::{NetSession, SessionOptions, TensorInput};

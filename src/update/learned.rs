@@ -16,14 +16,24 @@
 //! - `inp` = cnet's context of frame `i`;
 //! - `corr` = the correlation features at `coords` (`UpdateInput::corr`, DROID's channel
 //!   order), transposed to channel-first; the system must correlate **fnet** features (see
-//!   `slam`), since the weights were trained on them;
-//! - `flow` = `[coords − p; p*_prev − coords]`, clamped to ±[`FLOW_CLAMP_PX`] (DROID's `motn`);
+//!   `slam`), since the weights were trained on them, at DROID's scale `1/16`
+//!   ([`UpdateOperator::corr_scale`], [`crate::corr::CorrScale::Droid`]), with DROID's
+//!   4 levels and radius 3 (the model's 196 correlation channels admit no other pair);
+//! - `flow` = `[coords − p; p*_prev − coords]`, clamped to ±[`FLOW_CLAMP_PX`] (DROID's `motn`
+//!   in `factor_graph.py`, `FactorGraph.update`: `torch.cat([coords1 - self.coords0,
+//!   self.target - coords1], dim=-1)` then `.clamp(-64.0, 64.0)`), with `p` the grid pixel
+//!   centre (DROID's `coords_grid`: the top-left centre at (0, 0), as densa's convention);
 //! - `ii` = `source_id`, so the model's GraphAgg pools the edges leaving one frame.
 //!
 //! Outputs: `delta` (revision, grid px), `weight = sigmoid(·)` (0 where the reprojection is
-//! invalid, so BA ignores those pixels, as the weight-free operator does), `eta` (the same for
-//! all edges of one source frame; the system averages it per frame). The upsampling mask is
-//! not used by densa yet (depth is kept at 1/8 resolution).
+//! invalid, so BA ignores those pixels, as the weight-free operator does), and the damping
+//! `η = `[`DROID_DAMPING_SCALE`]` · eta + `[`DROID_DAMPING_EPS`] that DROID hands its BA
+//! (`FactorGraph.update`: `damping = .2 * self.damping[torch.unique(ii)] + EP`, `EP = 1e-7`),
+//! the same for all edges of one source frame (the system averages it per frame, which the
+//! affine map commutes with). The upsampling mask `upmask` is exported and checked but not
+//! used: densa keeps depth at 1/8 resolution, as DROID-SLAM does unless run with
+//! `--upsample` (its `FactorGraph(upsample=False)` default, where `DepthVideo.upsample`
+//! convex-upsamples the disparities for display only).
 
 use super::{EdgeFrames, UpdateError, UpdateInput, UpdateOperator, UpdateOutput, check_len};
 use crate::net::session::{ExecutionProvider, SessionOptions};
@@ -34,6 +44,11 @@ use std::path::PathBuf;
 
 /// DROID-SLAM clamps the motion features to ±64 grid pixels (`factor_graph.py`).
 pub const FLOW_CLAMP_PX: f32 = 64.0;
+/// DROID-SLAM scales the network's damping by 0.2 before its BA (`factor_graph.py`,
+/// `FactorGraph.update` and `update_lowmem`).
+pub const DROID_DAMPING_SCALE: f32 = 0.2;
+/// DROID-SLAM adds `EP = 1e-7` to the scaled damping (`FactorGraph.update(..., EP=1e-7)`).
+pub const DROID_DAMPING_EPS: f32 = 1e-7;
 /// Calls after which an edge's state is forgotten when it is not used.
 pub const MAX_STALE_CALLS: u64 = 64;
 const NAME: &str = "learned";
@@ -274,10 +289,19 @@ impl UpdateOperator for LearnedOperator {
                 weight[2 * p + 1] = 0.0;
             }
         }
+        let eta = out
+            .eta
+            .iter()
+            .map(|e| DROID_DAMPING_SCALE * e + DROID_DAMPING_EPS)
+            .collect();
         Ok(UpdateOutput {
             delta: out.delta,
             weight,
-            eta: out.eta,
+            eta,
         })
+    }
+
+    fn corr_scale(&self) -> crate::corr::CorrScale {
+        crate::corr::CorrScale::Droid
     }
 }
