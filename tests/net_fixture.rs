@@ -833,13 +833,9 @@ fn learned_operator_feeds_the_model_droids_inputs() {
         })
         .unwrap();
     assert_eq!(got.delta, want.delta);
-    for p in 0..hw {
+    for (p, ok) in valid.iter().enumerate() {
         for k in 0..2 {
-            let expect = if valid[p] {
-                want.weight[2 * p + k]
-            } else {
-                0.0
-            };
+            let expect = if *ok { want.weight[2 * p + k] } else { 0.0 };
             assert_eq!(got.weight[2 * p + k], expect, "weight at {p}");
         }
         let eta = 0.2 * want.eta[p] + 1e-7;

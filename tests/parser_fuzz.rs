@@ -268,8 +268,11 @@ struct Target {
     name: &'static str,
     file: PathBuf,
     seed: Vec<u8>,
-    check: Box<dyn Fn(&Path) -> Option<String> + Send + Sync>,
+    check: Check,
 }
+
+/// A target's parse: the refusal's message when it must name the file.
+type Check = Box<dyn Fn(&Path) -> Option<String> + Send + Sync>;
 
 fn fuzz(targets: Vec<Target>) {
     for (k, t) in targets.into_iter().enumerate() {
