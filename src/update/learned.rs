@@ -33,7 +33,8 @@
 //! affine map commutes with). The upsampling mask `upmask` is exported and checked but not
 //! used: densa keeps depth at 1/8 resolution, as DROID-SLAM does unless run with
 //! `--upsample` (its `FactorGraph(upsample=False)` default, where `DepthVideo.upsample`
-//! convex-upsamples the disparities for display only).
+//! convex-upsamples the disparities for display only; [`crate::net::update::convex_upsample`]
+//! is that step, for a caller that keeps the masks: 576 values per grid cell and keyframe).
 
 use super::{EdgeFrames, UpdateError, UpdateInput, UpdateOperator, UpdateOutput, check_len};
 use crate::net::session::{ExecutionProvider, SessionOptions};
