@@ -1025,3 +1025,44 @@ fn a_fifo_model_file_is_an_error_naming_it() {
         ))
     });
 }
+
+/// A `sensor.yaml` resolution that no image has (with intrinsics that fit it) is refused by
+/// the first image's size at once, before the stereo rectification sizes its tables by it
+/// (60160 x 38400 asked for 18 GB and ran on for minutes).
+#[cfg(unix)]
+#[test]
+fn euroc_resolution_beyond_the_images_is_refused_before_rectification() {
+    let Some(src) = common::shared_dataset("euroc resolution", "euroc_v1_01_easy_micro") else {
+        return;
+    };
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = euroc_copy(&src, tmp.path());
+    for cam in ["cam0", "cam1"] {
+        let path = dir.join("mav0").join(cam).join("sensor.yaml");
+        let text = String::from_utf8(read(&path)).unwrap();
+        let text: String = text
+            .lines()
+            .map(|l| {
+                if l.starts_with("resolution:") {
+                    "resolution: [60160, 38400]".to_string()
+                } else if l.starts_with("intrinsics:") {
+                    "intrinsics: [36692, 36583, 29377, 19870]".to_string()
+                } else {
+                    l.to_string()
+                }
+            })
+            .collect::<Vec<_>>()
+            .join("\n");
+        std::fs::write(&path, text).unwrap();
+    }
+    let d = dir.clone();
+    let msg = guarded("euroc with a 60160x38400 calibration", move || {
+        refusal(open_dataset(
+            &d,
+            DatasetFormat::Euroc,
+            &LoadOptions::default(),
+        ))
+    })
+    .expect("refused");
+    assert!(msg.contains(".png") && msg.contains("60160x38400"), "{msg}");
+}

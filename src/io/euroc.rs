@@ -400,11 +400,12 @@ pub fn open(dir: &Path, options: &LoadOptions) -> Result<SequenceDataset, Datase
         width: c.resolution.0,
         height: c.resolution.1,
     };
-    let rect = stereo_rectify(&model(&cam0), &model(&cam1), &cam1_from_cam0)
-        .map_err(|m| calib_err(&cam1_yaml, format!("stereo rectification: {m}")))?;
-    // Cheap early check of the first image size against the calibration.
+    // The first image's size against the calibration's, before the rectification sizes its
+    // tables by the calibration (a resolution no image has must not allocate them).
     let first_dims = super::image_io::image_dimensions(&frames[0].left)?;
     check_size(&frames[0].left, first_dims, cam0.resolution)?;
+    let rect = stereo_rectify(&model(&cam0), &model(&cam1), &cam1_from_cam0)
+        .map_err(|m| calib_err(&cam1_yaml, format!("stereo rectification: {m}")))?;
 
     let cam0_from_rect = rect.left_from_rect_l();
     let gt_tum = root.join(GT_TUM_PATH);
