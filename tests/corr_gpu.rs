@@ -105,6 +105,44 @@ fn gpu_matches_f64_reference_and_cpu() {
     }
 }
 
+/// The maps' scale reaches the kernels: with DROID-SLAM's `1/16` (the learned operator's) the
+/// GPU matches the f64 reference and the CPU, and the default `1/√D` result times `√D / 16`.
+#[test]
+fn gpu_honours_the_droid_correlation_scale() {
+    use densa::corr::CorrScale;
+    let Some(ctx) = context_or_skip("gpu_honours_the_droid_correlation_scale") else {
+        return;
+    };
+    let config = CorrConfig::default();
+    let gpu = GpuCorr::new(&ctx, config, GpuCorrOptions::default()).unwrap();
+    let cpu = CpuCorr::new(config).unwrap();
+    let (h, w, d) = SHAPES[1];
+    let feats = reference::random_features(7, 3, h, w, d);
+    let plain = FeatureMaps::new(&feats, 3, h, w, d).unwrap();
+    let droid = plain.clone().with_scale(CorrScale::Droid);
+    let coords = reference::stress_coords(17, 3, h, w);
+    let e = reference::backend_errors(&gpu, &droid, &edges(), &coords).unwrap();
+    assert!(
+        e.lookup < F32_TOL && e.alt < F32_TOL && e.pyramid < F32_TOL,
+        "{e:?}"
+    );
+    let lookup = |maps: &FeatureMaps<'_>| {
+        gpu.lookup(&gpu.build(maps, &edges()).unwrap(), &coords)
+            .unwrap()
+    };
+    let (a, b) = (lookup(&droid), lookup(&plain));
+    let on_cpu = cpu
+        .lookup(&cpu.build(&droid, &edges()).unwrap(), &coords)
+        .unwrap();
+    let ratio = (d as f32).sqrt() / 16.0;
+    let peak = b.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+    assert!(peak > 0.1, "{peak}");
+    for ((x, y), z) in a.iter().zip(&b).zip(&on_cpu) {
+        assert!((x - y * ratio).abs() <= 1e-5 * peak, "{x} vs {y} · {ratio}");
+        assert!((x - z).abs() <= 1e-5 * peak, "GPU {x} vs CPU {z}");
+    }
+}
+
 #[test]
 fn cpu_adapters_default_to_the_texture_kernel() {
     let Some(ctx) = context_or_skip("cpu_adapters_default_to_the_texture_kernel") else {
