@@ -32,7 +32,7 @@
 //! ```
 //!
 //! densa's system keeps depth at 1/8 resolution and does not call it (DROID-SLAM upsamples
-//! only with `--upsample`, for display).
+//! only with `--upsample`, into `disps_up` beside the disparities its BA works on).
 
 use super::fnet::fixed_dim;
 use super::manifest::Manifest;

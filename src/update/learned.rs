@@ -27,14 +27,15 @@
 //!
 //! Outputs: `delta` (revision, grid px), `weight = sigmoid(·)` (0 where the reprojection is
 //! invalid, so BA ignores those pixels, as the weight-free operator does), and the damping
-//! `η = `[`DROID_DAMPING_SCALE`]` · eta + `[`DROID_DAMPING_EPS`] that DROID hands its BA
-//! (`FactorGraph.update`: `damping = .2 * self.damping[torch.unique(ii)] + EP`, `EP = 1e-7`),
+//! `η = 0.2 · eta + 1e-7` ([`DROID_DAMPING_SCALE`], [`DROID_DAMPING_EPS`]) that DROID hands
+//! its BA (`FactorGraph.update`: `damping = .2 * self.damping[torch.unique(ii)] + EP`),
 //! the same for all edges of one source frame (the system averages it per frame, which the
 //! affine map commutes with). The upsampling mask `upmask` is exported and checked but not
 //! used: densa keeps depth at 1/8 resolution, as DROID-SLAM does unless run with
-//! `--upsample` (its `FactorGraph(upsample=False)` default, where `DepthVideo.upsample`
-//! convex-upsamples the disparities for display only; [`crate::net::update::convex_upsample`]
-//! is that step, for a caller that keeps the masks: 576 values per grid cell and keyframe).
+//! `--upsample` (its `FactorGraph(upsample=False)` default; with it, `DepthVideo.upsample`
+//! stores convex-upsampled disparities `disps_up` beside the 1/8-resolution ones its BA
+//! works on). [`crate::net::update::convex_upsample`] is that step, for a caller that keeps
+//! the masks (576 values per grid cell and keyframe).
 
 use super::{EdgeFrames, UpdateError, UpdateInput, UpdateOperator, UpdateOutput, check_len};
 use crate::net::session::{ExecutionProvider, SessionOptions};
