@@ -400,16 +400,17 @@ pub fn open(dir: &Path, options: &LoadOptions) -> Result<SequenceDataset, Datase
         width: c.resolution.0,
         height: c.resolution.1,
     };
-    let rect = stereo_rectify(&model(&cam0), &model(&cam1), &cam1_from_cam0)
-        .map_err(|m| calib_err(&cam1_yaml, format!("stereo rectification: {m}")))?;
-    // Cheap early check of the first image size against the calibration.
+    // The first image's size against the calibration's, before the rectification sizes its
+    // tables by the calibration (a resolution no image has must not allocate them).
     let first_dims = super::image_io::image_dimensions(&frames[0].left)?;
     check_size(&frames[0].left, first_dims, cam0.resolution)?;
+    let rect = stereo_rectify(&model(&cam0), &model(&cam1), &cam1_from_cam0)
+        .map_err(|m| calib_err(&cam1_yaml, format!("stereo rectification: {m}")))?;
 
     let cam0_from_rect = rect.left_from_rect_l();
     let gt_tum = root.join(GT_TUM_PATH);
     let gt_state = mav0.join(GT_STATE_PATH);
-    let (world_from_cam0, ground_truth_unusable) = if gt_tum.is_file() {
+    let (world_from_cam0, ground_truth_unusable) = if gt_tum.exists() {
         read_ground_truth(&gt_tum, || Trajectory::read_tum(&gt_tum))
     } else {
         read_ground_truth(&gt_state, || {
