@@ -477,8 +477,11 @@ pub struct BackendConfig {
     /// Non-maximum suppression radius, keyframes. Default 3 (`--backend_nms` of `demo.py` and
     /// `test_tum.py`); EuRoC preset 2 (`test_euroc.py`).
     pub nms: usize,
-    /// Edge budget per keyframe, edges. Default 16 (`droid_backend.py`: `max_factors = 16 ·
-    /// t`).
+    /// Edge budget of the global pass per keyframe, edges, the neighbourhood included.
+    /// Default 8; DROID's is 16 (`droid_backend.py`: `max_factors = 16 · t`). Chosen on the
+    /// dev suite (`docs/defaults.md`): fr1/xyz rgbd's final pass took 13.9 s with 16 (1572
+    /// proximity edges, 8.4 mm, 0.62°) and 4.7 s with 8 (326 edges, 8.9 mm, 0.56°); the
+    /// other jobs do not reach either budget.
     pub max_factors_per_keyframe: usize,
     /// Add proximity edges (non-neighbour pairs by frame distance, DROID's
     /// `add_proximity_factors`) to the global pass. Default unset: on in rgbd, stereo and
@@ -511,7 +514,7 @@ impl Default for BackendConfig {
             thresh_px: 22.0,
             radius: 2,
             nms: 3,
-            max_factors_per_keyframe: 16,
+            max_factors_per_keyframe: 8,
             proximity: None,
             min_gap: 0,
             revisit_factor: Some(DEFAULT_REVISIT_FACTOR),
