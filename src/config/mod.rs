@@ -889,6 +889,35 @@ impl SlamConfig {
         })?;
         let t = &self.system;
         check_non_negative("system.alpha_depth", t.alpha_depth)?;
+        check_unit("system.min_tracked_fraction", t.min_tracked_fraction)?;
+        check_non_negative("system.confident_weight", f64::from(t.confident_weight))?;
+        if let Some(tol) = t.reuse_tol_cells {
+            check_non_negative("system.reuse_tol_cells", tol)?;
+        }
+        let o = &t.operator;
+        for (field, lo, hi) in [
+            ("peak_cos", o.peak_cos_lo, o.peak_cos_hi),
+            ("ncc", o.ncc_lo, o.ncc_hi),
+        ] {
+            let (lo, hi) = (f64::from(lo), f64::from(hi));
+            if !(lo.is_finite() && hi.is_finite() && lo < hi) {
+                return Err(invalid(
+                    &format!("system.operator.{field}_lo, {field}_hi"),
+                    "finite values with lo < hi",
+                    format!("{lo}, {hi}"),
+                ));
+            }
+        }
+        check_non_negative(
+            "system.operator.max_refine_cells",
+            f64::from(o.max_refine_cells),
+        )?;
+        check_unit("system.operator.border_weight", f64::from(o.border_weight))?;
+        check_unit(
+            "system.operator.corr_weight_floor",
+            f64::from(o.corr_weight_floor),
+        )?;
+        check_non_negative("system.operator.eta", f64::from(o.eta))?;
         if let Err((field, expected, got)) = self.prior.check() {
             return Err(invalid(&format!("prior.{field}"), expected, got));
         }
@@ -922,6 +951,13 @@ fn check_min(field: &str, v: usize, min: usize) -> Result<(), ConfigError> {
 fn check_positive(field: &str, v: f64) -> Result<(), ConfigError> {
     if !(v.is_finite() && v > 0.0) {
         return Err(invalid(field, "a finite value > 0", v.to_string()));
+    }
+    Ok(())
+}
+
+fn check_unit(field: &str, v: f64) -> Result<(), ConfigError> {
+    if !(v.is_finite() && (0.0..=1.0).contains(&v)) {
+        return Err(invalid(field, "a value in [0, 1]", v.to_string()));
     }
     Ok(())
 }

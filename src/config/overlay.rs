@@ -68,6 +68,7 @@ pub(super) fn key_reference() -> Result<toml::Table, ConfigError> {
     r.system.frontend_iters = Some(DEFAULT_FRONTEND_ITERS);
     r.system.reuse_tol_cells = Some(DEFAULT_REUSE_TOL_CELLS);
     r.backend.every = Some(1);
+    r.backend.proximity = Some(true);
     r.update.weights = Some(std::path::PathBuf::from("weights"));
     r.update.threads = Some(1);
     to_table(&r)
