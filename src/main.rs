@@ -31,7 +31,11 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
                   Start with `densa demo` (a built-in synthetic scene, no files needed), check your \
                   machine with `densa info`, and score a trajectory against ground truth with \
                   `densa eval GT EST`.\n\n\
-                  Logging: -v / -vv, or RUST_LOG=densa=debug."
+                  Logging: -v / -vv, or RUST_LOG=densa=debug.\n\n\
+                  Exit status: 0 done; 1 an error (a run that stopped early has written the \
+                  frames so far, marked partial); 3 a run that lost most of its frames (its \
+                  outputs are written, verdict mostly_lost); 130 / 143 a run stopped by SIGINT / \
+                  SIGTERM (the frames so far are written)."
 )]
 struct Cli {
     /// Compute backend: `auto` uses a hardware GPU when one works and the CPU otherwise (a
@@ -417,6 +421,34 @@ impl std::fmt::Display for Interrupted {
 
 impl std::error::Error for Interrupted {}
 
+/// A run that lost most of its frames: the outputs are written (verdict `mostly_lost`); the
+/// process exits with [`EXIT_MOSTLY_LOST`].
+#[derive(Debug)]
+struct MostlyLost {
+    /// Frames lost.
+    lost: usize,
+    /// Frames read.
+    frames: usize,
+    /// Where the outputs went.
+    written: String,
+}
+
+/// Exit status of a run that lost most of its frames.
+const EXIT_MOSTLY_LOST: i32 = 3;
+
+impl std::fmt::Display for MostlyLost {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "tracking lost {} of {} frames; the outputs were written to {} with the verdict \
+             mostly_lost",
+            self.lost, self.frames, self.written
+        )
+    }
+}
+
+impl std::error::Error for MostlyLost {}
+
 /// Points `XDG_RUNTIME_DIR` at a private folder when it is unset or not a folder: the Vulkan
 /// loader's window-system layers (libwayland) print `error: XDG_RUNTIME_DIR is invalid or not
 /// set in the environment.` while densa only lists adapters, which reads like a failure of a
@@ -472,6 +504,10 @@ fn main() {
         if let Some(Interrupted { signal, .. }) = e.downcast_ref::<Interrupted>() {
             eprintln!("{e}");
             std::process::exit(128 + signal);
+        }
+        if e.downcast_ref::<MostlyLost>().is_some() {
+            eprintln!("error: {e}");
+            std::process::exit(EXIT_MOSTLY_LOST);
         }
         eprintln!("error: {}", error_chain(&e));
         std::process::exit(1);
@@ -730,6 +766,14 @@ fn run_and_report(
     };
     if let Some(signal) = densa::app::stop_signal().filter(|_| summary.partial) {
         return Err(Interrupted { signal, written }.into());
+    }
+    if summary.verdict == densa::app::summary::Verdict::MostlyLost {
+        return Err(MostlyLost {
+            lost: summary.lost_frames.len(),
+            frames: summary.frames,
+            written,
+        }
+        .into());
     }
     if summary.partial {
         bail!(

@@ -318,6 +318,7 @@ fn the_dense_pipeline_reports_its_keys() {
         "backend_proximity_edges",
         "backend_passes",
         "removed_keyframes",
+        "relocalised_frames",
         "warm_up_keyframes",
         "tracked_frames",
         "lost_frames",

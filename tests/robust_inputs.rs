@@ -595,3 +595,147 @@ fn eval_names_a_file_too_short_to_score_and_flags_an_unconstrained_alignment() {
     assert!(result.status.success());
     assert!(!text.contains("poorly determined"), "{text}");
 }
+
+/// The sim sequence, then its first frames again under later stamps: the camera is carried
+/// back to where it started (ORB-SLAM's "kidnapped robot").
+struct Kidnapped {
+    inner: densa::sim::SimDataset,
+    at: usize,
+}
+
+impl densa::io::Dataset for Kidnapped {
+    fn name(&self) -> &str {
+        "kidnapped-sim"
+    }
+    fn len(&self) -> usize {
+        self.at + 4
+    }
+    fn intrinsics(&self) -> densa::geometry::Intrinsics {
+        self.inner.intrinsics()
+    }
+    fn image_size(&self) -> (u32, u32) {
+        self.inner.image_size()
+    }
+    fn stereo(&self) -> Option<densa::io::StereoRig> {
+        self.inner.stereo()
+    }
+    fn has_depth(&self) -> bool {
+        true
+    }
+    fn timestamp_secs(&self, i: usize) -> Result<f64, DatasetError> {
+        Ok(i as f64 / 30.0)
+    }
+    fn frame(&self, i: usize) -> Result<densa::io::Frame, DatasetError> {
+        let source = if i < self.at { i } else { i - self.at };
+        let mut f = self.inner.frame(source)?;
+        f.index = i;
+        f.tstamp_secs = i as f64 / 30.0;
+        f.depth_tstamp_secs = f.depth_tstamp_secs.map(|_| f.tstamp_secs);
+        Ok(f)
+    }
+    fn ground_truth(&self) -> Option<&densa::Trajectory> {
+        None
+    }
+}
+
+/// Carried back to the start, the camera is put back at the first frame's pose (by tracking,
+/// relocalisation or the backend's revisit edges), not left at the prediction far away; every
+/// frame is tracked or relocalised, and the summary lists the relocalised ones.
+#[test]
+fn a_kidnapped_camera_is_put_back_at_the_start() {
+    let at = 40;
+    let inner = common::sim_dataset(
+        densa::sim::SimConfig {
+            width: 160,
+            height: 120,
+            frames: at,
+            ..Default::default()
+        },
+        false,
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let options = common::run_options(
+        SlamMode::Rgbd,
+        common::sim_slam_config(),
+        &dir.path().join("o"),
+        "cpu",
+    );
+    let (summary, output) = run_dense(&Kidnapped { inner, at }, &options, |_| {}).unwrap();
+    let json = read_json(&dir.path().join("o/summary.json"));
+    let relocalised: Vec<u64> = json["relocalised_frames"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|v| v.as_u64())
+        .collect();
+    let positions: Vec<glam::DVec3> = output
+        .trajectory
+        .iter()
+        .map(|(_, world_from_cam)| world_from_cam.translation)
+        .collect();
+    let start = positions[0];
+    let farthest = positions[..at]
+        .iter()
+        .map(|p| (*p - start).length())
+        .fold(0.0f64, f64::max);
+    let back = (positions[at] - start).length();
+    println!(
+        "relocalised {relocalised:?}, lost {:?}; farthest {farthest:.3} m, back {back:.3} m",
+        summary.lost_frames
+    );
+    assert_eq!(positions.len(), at + 4);
+    assert!(summary.lost_frames.is_empty(), "{:?}", summary.lost_frames);
+    assert!(farthest > 0.1, "the path moves: {farthest} m");
+    assert!(
+        back < 0.2 * farthest,
+        "{back} m from the start, {farthest} m at most"
+    );
+}
+
+/// A run that loses most of its frames writes its outputs with the verdict `mostly_lost` and
+/// exits with status 3 (`densa --help`): the first frames of TUM fr1/rpy with depth maps that
+/// measure nothing.
+#[test]
+fn a_mostly_lost_run_exits_with_status_3() {
+    let Some(data) = common::data_root("a_mostly_lost_run_exits_with_status_3") else {
+        return;
+    };
+    let src = data.join("tum_rgbd_fr1_rpy");
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("rgbd_dataset_freiburg1_zero");
+    std::fs::create_dir_all(dir.join("depth")).unwrap();
+    std::os::unix::fs::symlink(src.join("rgb"), dir.join("rgb")).unwrap();
+    let take = |name: &str| -> Vec<String> {
+        std::fs::read_to_string(src.join(name))
+            .unwrap()
+            .lines()
+            .filter(|l| !l.starts_with('#'))
+            .take(8)
+            .map(str::to_string)
+            .collect()
+    };
+    std::fs::write(dir.join("rgb.txt"), take("rgb.txt").join("\n") + "\n").unwrap();
+    let depth = take("depth.txt");
+    for line in &depth {
+        let file = line.split_whitespace().nth(1).unwrap();
+        image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::new(640, 480)
+            .save(dir.join(file))
+            .unwrap();
+    }
+    std::fs::write(dir.join("depth.txt"), depth.join("\n") + "\n").unwrap();
+    let out = tmp.path().join("out");
+    let o = densa()
+        .args(["--backend", "cpu", "-q", "run"])
+        .arg(&dir)
+        .args([
+            "--format", "tum", "--mode", "rgbd", "--stride", "1", "--out",
+        ])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(3), "{}", stderr(&o));
+    assert!(stderr(&o).contains("mostly_lost"), "{}", stderr(&o));
+    let summary = read_json(&out.join("summary.json"));
+    assert_eq!(summary["verdict"], "mostly_lost");
+    assert!(out.join("trajectory.tum").is_file());
+}

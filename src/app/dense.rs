@@ -47,6 +47,9 @@ pub struct DenseStats {
     pub backend_passes: usize,
     /// Keyframes the frontend's redundant-keyframe test removed (`frontend.keyframe_thresh_px`).
     pub removed_keyframes: usize,
+    /// Input frame indices of the frames tracking lost and relocalisation registered against
+    /// an earlier keyframe (the lost ones are `lost_frames`; the rest were tracked).
+    pub relocalised_frames: Vec<usize>,
     /// The keyframes the frontend's warm-up pass ran over (`frontend.init_iters` > 0), `None`
     /// when it did not run.
     pub warm_up_keyframes: Option<usize>,
@@ -197,6 +200,7 @@ impl Pipeline for DensePipeline {
                 backend_proximity_edges: result.backend_proximity_edges,
                 backend_passes: result.backend_passes,
                 removed_keyframes: result.removed_keyframes,
+                relocalised_frames: result.relocalised_frames,
                 warm_up_keyframes: result.warm_up_keyframes,
                 stages: result.stages,
                 keyframe_memory_bytes: result.memory_bytes,

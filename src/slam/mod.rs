@@ -157,6 +157,9 @@ pub struct SlamResult {
     pub keyframes: Trajectory,
     /// Input frame indices of the frames marked lost.
     pub lost_frames: Vec<usize>,
+    /// Input frame indices of the frames tracking lost and relocalisation registered against
+    /// an earlier keyframe (the tracking stage's module docs).
+    pub relocalised_frames: Vec<usize>,
     /// Coloured world points from the keyframe depths, filtered by multi-view consistency.
     pub points: crate::io::ply::PointCloud,
     /// Seconds per stage.
@@ -701,6 +704,7 @@ impl Slam {
             trajectory,
             keyframes,
             lost_frames,
+            relocalised_frames: self.tracker.relocalised.clone(),
             points,
             stages: self.stages,
             rolling_shutter_readout_s: self.shutter.rectified_readout_s,

@@ -10,8 +10,13 @@
 //!
 //! # Tracking loss
 //! A frame whose tracking has too few confident pixels (`system.min_tracked_fraction` of
-//! weights above `system.confident_weight`) or whose BA failed is lost: it keeps the
-//! predicted pose, and after `system.max_lost_frames` lost frames in a row the run stops.
+//! weights above `system.confident_weight`) or whose BA failed is not tracked. It is then
+//! **relocalised** if it can be (ORB-SLAM's `Relocalization`, by dense alignment instead of
+//! descriptor matching): it is tracked again, cold, against each of the
+//! [`RELOCALISE_KEYFRAMES`] newest keyframes from that keyframe's own pose, newest first, and
+//! the first that passes the same test gives its pose. Otherwise it is lost: it keeps the
+//! predicted pose, and after `system.max_lost_frames` lost frames in a row the run stops. Each
+//! relocalised frame is listed in the run's statistics (`relocalised_frames`).
 //!
 //! Operator outputs are reused between the rounds of one call only ([`super::target_cache`]);
 //! the refill's re-tracking ([`super::traj_filler`]) starts a cache of its own.
@@ -31,12 +36,27 @@ use crate::update::{EdgeFrames, EdgeImages};
 /// read (1/m).
 const UNUSED_DISP: f64 = 0.5;
 
+/// Keyframes a frame that tracking lost is relocalised against, newest first (module docs).
+pub(crate) const RELOCALISE_KEYFRAMES: usize = 8;
+
+/// How a frame was registered (module docs).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum FrameState {
+    /// Tracked against the newest keyframe.
+    Tracked,
+    /// Tracking failed; registered against an earlier keyframe instead.
+    Relocalised,
+    /// Neither: the frame keeps the predicted pose.
+    Lost,
+}
+
 /// The result of tracking one frame ([`Tracker::track`]).
 #[derive(Clone, Copy, Debug)]
 pub(crate) struct Tracked {
     /// `cam_from_world` (the prediction when lost).
     pub pose: Se3,
-    /// Mean induced flow against the keyframe, grid px (the motion filter's measure).
+    /// Mean induced flow against the keyframe it was registered to, grid px (the motion
+    /// filter's measure).
     pub flow_px: f64,
     /// Whether the frame is lost.
     pub lost: bool,
@@ -55,6 +75,8 @@ pub(crate) struct Tracker {
     lost_in_row: usize,
     /// Pixels tracking and the refill reused and evaluated.
     pub reuse: target_cache::ReuseCount,
+    /// Input frame indices of the frames relocalised.
+    pub relocalised: Vec<usize>,
 }
 
 impl Default for Tracker {
@@ -64,6 +86,7 @@ impl Default for Tracker {
             velocity_dt_secs: None,
             last_cam_from_world: None,
             lost_in_row: 0,
+            relocalised: Vec::new(),
             reuse: target_cache::ReuseCount::default(),
         }
     }
@@ -124,10 +147,31 @@ impl Tracker {
         let r = video.len() - 1;
         let last = self.last_cam_from_world.unwrap_or(Se3::IDENTITY);
         let predicted = self.velocity * last;
-        let (pose, flow, tracked_fraction, ok) =
+        let (mut pose, mut flow, tracked_fraction, ok) =
             self.track_against(setup, rounds, video, r, data, predicted, cold)?;
-        let lost = !ok || tracked_fraction < setup.tuning.min_tracked_fraction;
-        let pose = if lost { predicted } else { pose };
+        let passes = |ok: bool, fraction: f64| ok && fraction >= setup.tuning.min_tracked_fraction;
+        let mut state = FrameState::Tracked;
+        if !passes(ok, tracked_fraction) {
+            state = FrameState::Lost;
+            pose = predicted;
+            for k in (0..video.len()).rev().take(RELOCALISE_KEYFRAMES) {
+                let from = video[k].cam_from_world;
+                let (p, f, fraction, ok) =
+                    self.track_against(setup, rounds, video, k, data, from, true)?;
+                if passes(ok, fraction) {
+                    tracing::info!(
+                        frame = frame_index,
+                        keyframe = k,
+                        tracked_fraction = fraction,
+                        "relocalised against an earlier keyframe"
+                    );
+                    (pose, flow, state) = (p, f, FrameState::Relocalised);
+                    self.relocalised.push(frame_index);
+                    break;
+                }
+            }
+        }
+        let lost = state == FrameState::Lost;
         let mut stop = None;
         if lost {
             self.lost_in_row += 1;
@@ -145,7 +189,12 @@ impl Tracker {
         } else {
             self.lost_in_row = 0;
         }
-        self.velocity = pose * last.inverse();
+        // A relocalised pose may jump: the next prediction starts from it, at rest.
+        self.velocity = if state == FrameState::Relocalised {
+            Se3::IDENTITY
+        } else {
+            pose * last.inverse()
+        };
         self.velocity_dt_secs = last_stamp
             .map(|t| data.tstamp_secs - t)
             .filter(|dt| *dt > 0.0);
