@@ -143,14 +143,23 @@ fn cli_demo_prior_with_tiny_onnx_models() {
         .arg(out.path())
         .output()
         .unwrap();
+    // The tiny models' depths are untrained, so tracking may lose most frames: the run then
+    // exits with status 3, its outputs written all the same.
+    let code = status.status.code();
     assert!(
-        status.status.success(),
-        "{}",
+        code == Some(0) || code == Some(3),
+        "{code:?}: {}",
         String::from_utf8_lossy(&status.stderr)
     );
     let json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.path().join("summary.json")).unwrap())
             .unwrap();
+    assert_eq!(
+        code == Some(3),
+        json["verdict"] == "mostly_lost",
+        "{}",
+        json["verdict"]
+    );
     assert_eq!(json["mode"], "prior");
     assert_eq!(json["prior"]["depth_model"], "tiny_depth_anything");
     assert_eq!(json["prior"]["metric_model"], "tiny_zoedepth");
