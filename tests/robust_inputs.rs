@@ -406,18 +406,6 @@ impl densa::io::Dataset for NoDepth {
     }
 }
 
-fn sim(frames: usize) -> densa::sim::SimDataset {
-    common::sim_dataset(
-        densa::sim::SimConfig {
-            width: 64,
-            height: 48,
-            frames,
-            ..Default::default()
-        },
-        false,
-    )
-}
-
 #[test]
 fn cells_without_depth_never_become_points() {
     let dir = tempfile::tempdir().unwrap();
@@ -427,7 +415,7 @@ fn cells_without_depth_never_become_points() {
         &dir.path().join("o"),
         "cpu",
     );
-    let (summary, output) = run_dense(&NoDepth(sim(6)), &options, |_| {}).unwrap();
+    let (summary, output) = run_dense(&NoDepth(common::small_sim(6)), &options, |_| {}).unwrap();
     // No depth anywhere: every point would be the filled-in default inverse depth (2 m).
     let at_default = output
         .points
@@ -454,7 +442,7 @@ fn cells_without_depth_never_become_points() {
     assert_eq!(summary.verdict.as_str(), expected, "{lost} lost");
 
     // With depth the same run keeps its points and is complete.
-    let (summary, output) = run_dense(&sim(6), &options, |_| {}).unwrap();
+    let (summary, output) = run_dense(&common::small_sim(6), &options, |_| {}).unwrap();
     assert!(!output.points.points.is_empty());
     assert_eq!(summary.verdict.as_str(), "complete");
     assert_eq!(

@@ -168,31 +168,19 @@ fn demo_names_an_unusable_output_folder() {
     );
 }
 
-fn sim(frames: usize) -> densa::sim::SimDataset {
-    common::sim_dataset(
-        densa::sim::SimConfig {
-            width: 64,
-            height: 48,
-            frames,
-            ..Default::default()
-        },
-        false,
-    )
-}
-
 #[test]
 fn a_partial_run_never_replaces_a_complete_one() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("o");
     let options = common::run_options(SlamMode::Rgbd, common::sim_slam_config(), &out, "cpu");
-    let (complete, _) = run_dense(&sim(6), &options, |_| {}).unwrap();
+    let (complete, _) = run_dense(&common::small_sim(6), &options, |_| {}).unwrap();
     assert!(!complete.partial);
     assert_eq!(complete.out_dir, out);
     let before = std::fs::read(out.join("trajectory.tum")).unwrap();
 
     // A run that fails at frame 3 goes beside the complete one.
     let failing = common::FailingDataset {
-        inner: sim(6),
+        inner: common::small_sim(6),
         fail_at: 3,
     };
     let (partial, _) = run_dense(&failing, &options, |_| {}).unwrap();
@@ -215,7 +203,7 @@ fn a_partial_run_never_replaces_a_complete_one() {
     let options = common::run_options(SlamMode::Rgbd, common::sim_slam_config(), &fresh, "cpu");
     for fail_from in [4, 2] {
         let failing = common::FailingDataset {
-            inner: sim(6),
+            inner: common::small_sim(6),
             fail_at: fail_from,
         };
         let (s, _) = run_dense(&failing, &options, |_| {}).unwrap();
@@ -360,7 +348,7 @@ fn the_library_run_checks_the_mode_before_the_run() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("o");
     let no_prior = common::run_options(SlamMode::Prior, common::sim_slam_config(), &out, "cpu");
-    let err = run_dense(&sim(3), &no_prior, |_| {})
+    let err = run_dense(&common::small_sim(3), &no_prior, |_| {})
         .unwrap_err()
         .to_string();
     assert!(err.contains("--depth-model"), "{err}");

@@ -242,3 +242,16 @@ impl densa::io::Dataset for FailingDataset {
         self.inner.ground_truth()
     }
 }
+
+/// The 64 x 48 sim sequence of `frames` frames, without stereo.
+pub fn small_sim(frames: usize) -> densa::sim::SimDataset {
+    sim_dataset(
+        densa::sim::SimConfig {
+            width: 64,
+            height: 48,
+            frames,
+            ..Default::default()
+        },
+        false,
+    )
+}

@@ -370,40 +370,49 @@ pub fn job_result(folder: &Path, spec: &JobSpec) -> JobResult {
                 .to_string(),
         );
     }
+    let scoring = scoring_inputs(folder, spec);
     if let Some(align) = spec.align.as_deref()
         && r.alignment.as_deref() != Some(align)
     {
-        rescore(folder, spec, align, &mut r);
+        rescore(&scoring, align, &mut r);
     }
-    r.still_ate_m = still_ate_of(folder, spec);
+    r.still_ate_m = scoring
+        .ok()
+        .and_then(|(gt, est)| still_camera_ate(&gt, &est.stamps_secs));
     r
+}
+
+/// The job's ground truth and its `trajectory.tum`, read once for the scores that need them.
+fn scoring_inputs(folder: &Path, spec: &JobSpec) -> Result<(Trajectory, Trajectory), String> {
+    let format = spec.dataset_format().map_err(|e| e.to_string())?;
+    let dataset = crate::io::open_dataset(&spec.path, format, &crate::io::LoadOptions::default())
+        .map_err(|e| e.to_string())?;
+    let gt = dataset
+        .ground_truth()
+        .ok_or_else(|| format!("{} has no ground truth", spec.path.display()))?
+        .clone();
+    let file = folder.join("trajectory.tum");
+    let est = Trajectory::read_tum(&file).map_err(|e| format!("{}: {e}", file.display()))?;
+    Ok((gt, est))
 }
 
 /// Scores the job's `trajectory.tum` again with the job's own alignment (`align`), in place
 /// of the run's; without ground truth or a trajectory the accuracy is cleared and the job
 /// marked failed with the reason.
-fn rescore(folder: &Path, spec: &JobSpec, align: &str, r: &mut JobResult) {
+fn rescore(scoring: &Result<(Trajectory, Trajectory), String>, align: &str, r: &mut JobResult) {
     let alignment = if align == "sim3" {
         crate::eval::Alignment::Sim3
     } else {
         crate::eval::Alignment::Se3
     };
-    let scored = (|| -> Result<crate::eval::EvalReport, String> {
-        let format = spec.dataset_format().map_err(|e| e.to_string())?;
-        let dataset =
-            crate::io::open_dataset(&spec.path, format, &crate::io::LoadOptions::default())
-                .map_err(|e| e.to_string())?;
-        let gt = dataset
-            .ground_truth()
-            .ok_or_else(|| format!("{} has no ground truth", spec.path.display()))?;
-        let file = folder.join("trajectory.tum");
-        let est = Trajectory::read_tum(&file).map_err(|e| format!("{}: {e}", file.display()))?;
-        let opts = crate::eval::EvalOptions {
-            alignment,
-            ..crate::eval::EvalOptions::default()
-        };
-        crate::eval::evaluate(gt, &est, &opts).map_err(|e| e.to_string())
-    })();
+    let opts = crate::eval::EvalOptions {
+        alignment,
+        ..crate::eval::EvalOptions::default()
+    };
+    let scored = scoring
+        .as_ref()
+        .map_err(String::clone)
+        .and_then(|(gt, est)| crate::eval::evaluate(gt, est, &opts).map_err(|e| e.to_string()));
     match scored {
         Ok(e) => {
             r.alignment = Some(align.to_string());
@@ -434,16 +443,6 @@ fn log_error(folder: &Path) -> Option<String> {
         .rev()
         .find_map(|l| l.trim().strip_prefix("error:"))
         .map(|e| e.trim().to_string())
-}
-
-/// The still-camera ATE of the job's ground truth at its trajectory's stamps.
-fn still_ate_of(folder: &Path, spec: &JobSpec) -> Option<f64> {
-    let format = spec.dataset_format().ok()?;
-    let dataset =
-        crate::io::open_dataset(&spec.path, format, &crate::io::LoadOptions::default()).ok()?;
-    let gt = dataset.ground_truth()?;
-    let est = Trajectory::read_tum(&folder.join("trajectory.tum")).ok()?;
-    still_camera_ate(gt, &est.stamps_secs)
 }
 
 /// Mean and worst per mode (see the module docs).
