@@ -28,6 +28,7 @@ pub mod gpu;
 pub mod graph;
 pub mod io;
 pub mod net;
+pub mod place;
 pub mod prior;
 pub mod sim;
 pub mod slam;

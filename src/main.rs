@@ -77,6 +77,43 @@ enum Command {
     Info(InfoArgs),
     /// Print the effective configuration as TOML, each setting with its documentation.
     Config(ConfigArgs),
+    /// Place-recognition vocabularies: `densa vocab train IMAGES... --out vocab.bin`.
+    Vocab(VocabArgs),
+}
+
+#[derive(Args, Debug)]
+struct VocabArgs {
+    #[command(subcommand)]
+    command: VocabCommand,
+}
+
+#[derive(Subcommand, Debug)]
+enum VocabCommand {
+    /// Train a bag-of-words vocabulary on the ORB features of images (files, or folders searched
+    /// for .png/.jpg).
+    Train(VocabTrainArgs),
+}
+
+#[derive(Args, Debug)]
+struct VocabTrainArgs {
+    /// Images or folders of images.
+    #[arg(required = true)]
+    images: Vec<PathBuf>,
+    /// Output vocabulary file.
+    #[arg(long)]
+    out: PathBuf,
+    /// Branching factor.
+    #[arg(long, default_value_t = 10)]
+    k: usize,
+    /// Levels below the root (at most k^levels words).
+    #[arg(long, default_value_t = 5)]
+    levels: usize,
+    /// ORB features per image.
+    #[arg(long, default_value_t = 1000)]
+    features: usize,
+    /// Seed of the clustering.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
 }
 
 #[derive(Args, Debug)]
@@ -549,6 +586,9 @@ fn dispatch(cli: &Cli) -> Result<()> {
         Command::Bench(a) => bench(a, cli.backend),
         Command::Info(a) => info(a, &gpu_options, cli.backend),
         Command::Config(a) => print_config(a),
+        Command::Vocab(a) => match &a.command {
+            VocabCommand::Train(t) => vocab_train(t, cli.quiet),
+        },
     }
 }
 
@@ -952,6 +992,46 @@ fn eval(a: &EvalArgs) -> Result<()> {
     } else {
         out!("{}", report.to_table());
     }
+    Ok(())
+}
+
+fn vocab_train(a: &VocabTrainArgs, quiet: bool) -> Result<()> {
+    let bar = if quiet {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(1000)
+    };
+    bar.set_style(
+        ProgressStyle::with_template("{msg:>10} [{bar:40}] {percent:>3}% {elapsed}")
+            .expect("a valid template")
+            .progress_chars("=> "),
+    );
+    let params = densa::place::VocabParams {
+        k: a.k,
+        levels: a.levels,
+        seed: a.seed,
+    };
+    let started = Instant::now();
+    let (vocab, stats) =
+        densa::place::train::train_from_images(&a.images, params, a.features, &|stage, f| {
+            bar.set_message(stage.to_string());
+            bar.set_position((f * 1000.0) as u64);
+        })?;
+    bar.finish_and_clear();
+    vocab
+        .save(&a.out)
+        .with_context(|| format!("writing {}", a.out.display()))?;
+    out!(
+        "{}: {} words ({} nodes, k {}, {} levels) from {} descriptors of {} images in {:.1} s",
+        a.out.display(),
+        vocab.n_words(),
+        vocab.n_nodes(),
+        vocab.k(),
+        vocab.levels(),
+        stats.descriptors,
+        stats.images,
+        started.elapsed().as_secs_f64()
+    );
     Ok(())
 }
 
