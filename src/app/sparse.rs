@@ -34,6 +34,9 @@ pub struct SparseStats {
     pub stages: SparseStageSecs,
     /// Prior mode: the scale recovery method, the model names and the per-frame fits.
     pub prior: Option<crate::prior::PriorSummary>,
+    /// The loops closed: the frames of the two keyframes, the matches that verified the loop
+    /// and the size of the correction.
+    pub loops: Vec<crate::sparse::loop_closing::LoopClosure>,
 }
 
 impl PipelineStats for SparseStats {
@@ -42,13 +45,14 @@ impl PipelineStats for SparseStats {
             ("features", self.stages.features),
             ("tracking", self.stages.tracking),
             ("mapping", self.stages.mapping),
+            ("loop_closing", self.stages.loop_closing),
         ]
     }
 
     fn table_lines(&self) -> String {
         format!(
             "sparse: {:.0} features/frame ({}), {:.0} matches/frame, {} map points, {} keyframes \
-             made, {} culled\n",
+             made, {} culled, {} loops closed\n",
             self.mean_features,
             if self.adaptive_features {
                 "adaptive"
@@ -58,7 +62,8 @@ impl PipelineStats for SparseStats {
             self.mean_matches,
             self.map_points,
             self.keyframes_made,
-            self.keyframes_culled
+            self.keyframes_culled,
+            self.loops.len()
         )
     }
 }
@@ -146,6 +151,7 @@ impl Pipeline for SparsePipeline {
                 relocalised_frames: r.relocalised_frames,
                 stages: r.stages,
                 prior: r.prior,
+                loops: r.loops,
             },
             trajectory: r.trajectory,
             keyframes: r.keyframes,

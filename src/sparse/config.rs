@@ -106,6 +106,12 @@ pub struct SparseConfig {
     /// Points a monocular initialisation must triangulate, and keypoints with depth a first
     /// frame with depth must have. Default 50 (ORB-SLAM2's monocular figure).
     pub init_min_points: usize,
+    /// Close loops ([`crate::sparse::loop_closing`]): place recognition over the keyframes,
+    /// geometric verification, essential-graph optimisation and a global BA. Default true.
+    pub loop_closing: bool,
+    /// The place-recognition vocabulary: a densa `.bin` (`densa vocab train`) or ORB-SLAM's
+    /// `ORBvoc.txt`. Default empty: the vocabulary built into densa (models/README.md).
+    pub vocabulary: String,
     /// Seed of the RANSAC sampling (the run is deterministic for a seed).
     pub seed: u64,
 }
@@ -147,6 +153,8 @@ impl Default for SparseConfig {
             init_ransac_iterations: 200,
             init_min_parallax_deg: 1.0,
             init_min_points: 50,
+            loop_closing: true,
+            vocabulary: String::new(),
             seed: 0,
         }
     }

@@ -6,7 +6,9 @@
 //! - Geometry: monocular two-view initialisation ([`two_view`]), motion-only and local bundle
 //!   adjustment over 3-D points ([`ba`]).
 //! - SLAM: the map ([`map`]), guided matching ([`search`]), local mapping ([`mapping`]),
-//!   tracking and the system ([`system`]), settings ([`config`]).
+//!   tracking and the system ([`system`]), settings ([`config`]); loop closing on the place
+//!   recognition of [`crate::place`] ([`loop_closing`]) with a Sim(3) pose graph
+//!   ([`pose_graph`]).
 //!
 //! # Conventions
 //! - Images are 8-bit grey ([`image::GrayImage`]); colour input is converted by the caller
@@ -31,11 +33,13 @@ pub mod ba;
 pub mod config;
 mod fast;
 pub mod frame;
+pub mod loop_closing;
 pub mod map;
 pub mod mapping;
 pub mod matching;
 pub mod orb;
 pub mod pattern;
+pub mod pose_graph;
 mod pyramid;
 pub mod search;
 pub mod stereo;

@@ -136,6 +136,8 @@ pub struct SparseStageSecs {
     pub tracking: f64,
     /// Local mapping.
     pub mapping: f64,
+    /// Loop detection and correction, the global BA after a loop included.
+    pub loop_closing: f64,
 }
 
 /// What [`SparseSlam::finish`] returns.
@@ -167,6 +169,8 @@ pub struct SparseResult {
     pub adaptive_features: bool,
     /// Prior mode: the depth prior's summary.
     pub prior: Option<crate::prior::PriorSummary>,
+    /// The loops closed, in order.
+    pub loops: Vec<super::loop_closing::LoopClosure>,
 }
 
 /// A frame's pose as stored until the end (module docs, "Trajectory").
@@ -197,6 +201,7 @@ pub struct SparseSlam {
     prior: Option<crate::prior::DepthPrior>,
     map: SparseMap,
     mapper: LocalMapper,
+    loop_closer: Option<super::loop_closing::LoopCloser>,
     state: TrackingState,
     /// The last frame, tracked, and its pose.
     last: Option<(TrackedFrame, Se3)>,
@@ -271,7 +276,26 @@ impl SparseSlam {
             size,
         };
         let mono = mode == SlamMode::Mono;
+        let loop_closer = if config.loop_closing {
+            let vocab = if config.vocabulary.is_empty() {
+                crate::place::Vocabulary::builtin()
+            } else {
+                std::sync::Arc::new(
+                    crate::place::Vocabulary::load_any(std::path::Path::new(&config.vocabulary))
+                        .map_err(|e| SparseSlamError::Input(format!("sparse.vocabulary: {e}")))?,
+                )
+            };
+            Some(super::loop_closing::LoopCloser::new(
+                vocab,
+                camera,
+                mono,
+                config.seed,
+            ))
+        } else {
+            None
+        };
         Ok(Self {
+            loop_closer,
             extractor: OrbExtractor::new(config.orb())?,
             count: AdaptiveFeatureCount::new(config.adaptive_count())?,
             map: SparseMap::new(config.scale_factor, config.n_levels),
@@ -415,8 +439,13 @@ impl SparseSlam {
                     .map(|(_, last_pose)| cam_from_world * last_pose.inverse());
                 self.state = TrackingState::Ok;
                 self.last_world_from_cam = world_from_cam;
-                if make_keyframe {
-                    self.insert_keyframe(&cur, cam_from_world)?;
+                let mut cam_from_world = cam_from_world;
+                let mut world_from_cam = world_from_cam;
+                if make_keyframe && let Some(moved) = self.insert_keyframe(&cur, cam_from_world)? {
+                    // A loop closed at this keyframe: the frame takes its corrected pose.
+                    cam_from_world = moved;
+                    world_from_cam = moved.inverse();
+                    self.last_world_from_cam = world_from_cam;
                 }
                 let t3 = Instant::now();
                 self.stages.mapping += (t3 - t2).as_secs_f64();
@@ -704,7 +733,11 @@ impl SparseSlam {
                     point: pi,
                     obs: PointObservation {
                         uv_px: [f64::from(kp.x_px), f64::from(kp.y_px)],
-                        u_right_px: None,
+                        u_right_px: if self.mono() {
+                            None
+                        } else {
+                            self.map.keyframes[k].frame.u_right_px[i].map(f64::from)
+                        },
                         inv_sigma2: 1.0 / self.map.level_sigma2(kp.level),
                     },
                 });
@@ -1022,12 +1055,13 @@ impl SparseSlam {
         c1 && ((inliers as f64) < ratio * ref_matches as f64 || need_close) && inliers > 15
     }
 
-    /// Makes `cur` a keyframe and runs local mapping on it.
+    /// Makes `cur` a keyframe and runs local mapping and loop closing on it; returns the
+    /// keyframe's corrected pose when a loop closed.
     fn insert_keyframe(
         &mut self,
         cur: &TrackedFrame,
         cam_from_world: Se3,
-    ) -> Result<(), SparseSlamError> {
+    ) -> Result<Option<Se3>, SparseSlamError> {
         let kf = self.map.add_keyframe(cur.frame.clone(), cam_from_world);
         for i in 0..cur.points.len() {
             if let Some(p) = cur.points[i]
@@ -1071,8 +1105,21 @@ impl SparseSlam {
         self.mapping.culled_keyframes += report.culled_keyframes;
         if self.map.keyframes.get(kf).is_some_and(|k| k.bad) {
             self.reference = self.map.covisible(kf, 1).first().map(|&(k, _)| k);
+            return Ok(None);
         }
-        Ok(())
+        let t = Instant::now();
+        let mut moved = None;
+        if let Some(closer) = self.loop_closer.as_mut()
+            && closer.process(&mut self.map, kf).is_some()
+        {
+            let good: Vec<KeyFrameId> = (0..self.map.keyframes.len())
+                .filter(|&k| !self.map.keyframes[k].bad)
+                .collect();
+            self.global_ba(&good)?;
+            moved = Some(self.map.keyframes[kf].cam_from_world);
+        }
+        self.stages.loop_closing += t.elapsed().as_secs_f64();
+        Ok(moved)
     }
 
     /// Relocalisation of a lost frame (module docs, step 4).
@@ -1080,11 +1127,19 @@ impl SparseSlam {
         &mut self,
         sf: SparseFrame,
     ) -> Result<Option<(TrackedFrame, Se3, bool)>, SparseSlamError> {
-        let candidates: Vec<KeyFrameId> = (0..self.map.keyframes.len())
+        // The place database's candidates first, then the newest keyframes.
+        let mut candidates: Vec<KeyFrameId> = self
+            .loop_closer
+            .as_ref()
+            .map(|c| c.relocalisation_candidates(&self.map, &sf.descriptors))
+            .unwrap_or_default();
+        candidates.truncate(RELOCALISATION_CANDIDATES);
+        let recent: Vec<KeyFrameId> = (0..self.map.keyframes.len())
             .rev()
-            .filter(|&k| !self.map.keyframes[k].bad)
+            .filter(|&k| !self.map.keyframes[k].bad && !candidates.contains(&k))
             .take(RELOCALISATION_CANDIDATES)
             .collect();
+        candidates.extend(recent);
         for kf in candidates {
             let matches = match_keyframe_by_descriptor(&self.map, kf, &sf, 0.75);
             if matches.len() < 15 {
@@ -1219,6 +1274,11 @@ impl SparseSlam {
             stages: self.stages,
             adaptive_features: self.config.adaptive,
             prior: self.prior.as_ref().map(|p| p.summary()),
+            loops: self
+                .loop_closer
+                .as_ref()
+                .map(|c| c.loops.clone())
+                .unwrap_or_default(),
         }
     }
 }
