@@ -316,6 +316,7 @@ fn the_dense_pipeline_reports_its_keys() {
         "frames",
         "keyframes",
         "backend_proximity_edges",
+        "backend_retrieval_edges",
         "backend_passes",
         "removed_keyframes",
         "relocalised_frames",

@@ -43,6 +43,8 @@ pub struct RunOptions {
 pub struct DenseStats {
     /// Proximity (non-neighbour) edges of the global backend pass.
     pub backend_proximity_edges: usize,
+    /// Retrieval edges of the last global backend pass (`backend.retrieval`).
+    pub backend_retrieval_edges: usize,
     /// Global backend passes: the periodic ones (`backend.every`) and the final one.
     pub backend_passes: usize,
     /// Keyframes the frontend's redundant-keyframe test removed (`frontend.keyframe_thresh_px`).
@@ -198,6 +200,7 @@ impl Pipeline for DensePipeline {
         Ok(PipelineOutput {
             stats: DenseStats {
                 backend_proximity_edges: result.backend_proximity_edges,
+                backend_retrieval_edges: result.backend_retrieval_edges,
                 backend_passes: result.backend_passes,
                 removed_keyframes: result.removed_keyframes,
                 relocalised_frames: result.relocalised_frames,

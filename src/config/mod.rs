@@ -506,7 +506,37 @@ pub struct BackendConfig {
     /// `demo.py` does. Default unset: half of `video.buffer` ([`BackendConfig::period`]), so
     /// that every keyframe takes part in a global pass before it leaves the buffer.
     pub every: Option<usize>,
+    /// Add retrieval edges to the global pass: pairs whose images are alike by their
+    /// bag-of-words vectors (ORB descriptors of each keyframe through the built-in vocabulary,
+    /// [`crate::place`]), found whatever the current poses are (DPV-SLAM's image-retrieval loop
+    /// closure, the `backend.rs` module docs). Default unset: off in every mode
+    /// ([`BackendConfig::retrieval_for`]); `docs/defaults.md` has the dev-suite figures.
+    pub retrieval: Option<bool>,
+    /// Least bag-of-words score of a retrieval edge (the absolute floor under the relative
+    /// threshold `retrieval_neighbour_factor`), in `[0, 1]`. Default
+    /// [`DEFAULT_RETRIEVAL_MIN_SCORE`].
+    pub retrieval_min_score: f64,
+    /// A retrieval candidate of keyframe `i` must score at least this factor of the lowest
+    /// score of `i`'s temporal neighbours `i ± 1, i ± 2` (ORB-SLAM's normalisation by the
+    /// covisible keyframes, T-RO 2015 §VII-A, with factor 1). Default
+    /// [`DEFAULT_RETRIEVAL_NEIGHBOUR_FACTOR`].
+    pub retrieval_neighbour_factor: f64,
+    /// Retrieval edges kept per keyframe at most, the best-scoring first. Default
+    /// [`DEFAULT_RETRIEVAL_PER_KEYFRAME`].
+    pub retrieval_per_keyframe: usize,
+    /// ORB features per keyframe for its bag-of-words vector, at input resolution. Default
+    /// [`DEFAULT_RETRIEVAL_FEATURES`].
+    pub retrieval_features: usize,
 }
+
+/// Default [`BackendConfig::retrieval_min_score`].
+pub const DEFAULT_RETRIEVAL_MIN_SCORE: f64 = 0.05;
+/// Default [`BackendConfig::retrieval_neighbour_factor`].
+pub const DEFAULT_RETRIEVAL_NEIGHBOUR_FACTOR: f64 = 1.0;
+/// Default [`BackendConfig::retrieval_per_keyframe`].
+pub const DEFAULT_RETRIEVAL_PER_KEYFRAME: usize = 2;
+/// Default [`BackendConfig::retrieval_features`].
+pub const DEFAULT_RETRIEVAL_FEATURES: usize = 500;
 
 impl Default for BackendConfig {
     fn default() -> Self {
@@ -519,6 +549,11 @@ impl Default for BackendConfig {
             min_gap: 0,
             revisit_factor: Some(DEFAULT_REVISIT_FACTOR),
             every: None,
+            retrieval: None,
+            retrieval_min_score: DEFAULT_RETRIEVAL_MIN_SCORE,
+            retrieval_neighbour_factor: DEFAULT_RETRIEVAL_NEIGHBOUR_FACTOR,
+            retrieval_per_keyframe: DEFAULT_RETRIEVAL_PER_KEYFRAME,
+            retrieval_features: DEFAULT_RETRIEVAL_FEATURES,
         }
     }
 }
@@ -530,6 +565,11 @@ impl BackendConfig {
     /// Whether the global pass adds proximity edges in `mode` ([`Self::proximity`]).
     pub fn proximity_for(&self, mode: SlamMode) -> bool {
         self.proximity.unwrap_or(mode != SlamMode::Mono)
+    }
+
+    /// Whether the global pass adds retrieval edges in `mode` ([`Self::retrieval`]).
+    pub fn retrieval_for(&self, _mode: SlamMode) -> bool {
+        self.retrieval.unwrap_or(false)
     }
 
     /// Keyframes between periodic global passes for a keyframe buffer of `buffer`
@@ -807,6 +847,7 @@ impl SlamConfig {
         c.system.backend_iters = Some(backend_iters(&self.system, mode));
         c.system.reuse_tol_cells = Some(reuse_tol_cells(&self.system, mode));
         c.backend.proximity = Some(self.backend.proximity_for(mode));
+        c.backend.retrieval = Some(self.backend.retrieval_for(mode));
         c
     }
 
@@ -891,6 +932,23 @@ impl SlamConfig {
             b.max_factors_per_keyframe,
             1,
         )?;
+        if !(0.0..=1.0).contains(&b.retrieval_min_score) {
+            return Err(invalid(
+                "backend.retrieval_min_score",
+                "a score in [0, 1]",
+                b.retrieval_min_score.to_string(),
+            ));
+        }
+        check_non_negative(
+            "backend.retrieval_neighbour_factor",
+            b.retrieval_neighbour_factor,
+        )?;
+        check_min(
+            "backend.retrieval_per_keyframe",
+            b.retrieval_per_keyframe,
+            1,
+        )?;
+        check_min("backend.retrieval_features", b.retrieval_features, 1)?;
         let g = &self.graph;
         if !(g.beta.is_finite() && (0.0..=1.0).contains(&g.beta)) {
             return Err(invalid(

@@ -12,7 +12,8 @@
 //! | depth initialisation | `depth_init.rs` | a new keyframe's inverse depths: sensor, prior, carried over, stereo ([`stereo_init`]) |
 //! | keyframe buffer | `video.rs` | the keyframes, freezing beyond `video.buffer`, DROID's frame distance |
 //! | frontend | `frontend.rs` | windowed BA (or DROID's factor graph) after each keyframe; redundant-keyframe test, warm-up |
-//! | backend | `backend.rs` | global passes over the buffer, periodic and at the end, with optional proximity edges |
+//! | backend | `backend.rs` | global passes over the buffer, periodic and at the end, with optional proximity and retrieval edges |
+//! | places | `places.rs` | each keyframe's bag-of-words vector, the place database indexed like the buffer, retrieval pairs |
 //! | update rounds | `rounds.rs` | lookup → operator → BA per round, on the backends chosen from `--backend` (`lookup.rs`, [`crate::ba`]); reuse of operator outputs ([`target_cache`]) |
 //! | trajectory filler | `traj_filler.rs` | every frame's pose relative to its keyframe, re-tracked once the map around it is refined |
 //! | point cloud | `points.rs` | multi-view consistent keyframe points |
@@ -63,6 +64,7 @@ mod depth_init;
 mod frontend;
 mod lookup;
 mod motion_filter;
+mod places;
 mod points;
 mod prep;
 pub mod rolling_shutter;
@@ -90,6 +92,7 @@ use backend::Backend;
 use frontend::Frontend;
 use glam::DVec3;
 use image::RgbImage;
+use places::PlaceEncoder;
 use prep::{Ahead, Encoders, Prep, Preparer};
 use rolling_shutter::RollingShutter;
 use rounds::Rounds;
@@ -170,6 +173,8 @@ pub struct SlamResult {
     pub memory_bytes: usize,
     /// Proximity (non-neighbour) edges of the last global backend pass.
     pub backend_proximity_edges: usize,
+    /// Retrieval edges of the last global backend pass (`backend.retrieval`).
+    pub backend_retrieval_edges: usize,
     /// Global backend passes run: the periodic ones during the run and the final one.
     pub backend_passes: usize,
     /// Keyframes the frontend's redundant-keyframe test removed
@@ -200,6 +205,8 @@ pub struct Slam {
     video: KeyframeBuffer,
     frontend: Frontend,
     backend: Backend,
+    /// Bag-of-words vectors of new keyframes (`backend.retrieval` on for the mode).
+    places: Option<PlaceEncoder>,
     rounds: Rounds,
     filler: TrajFiller,
     prior: Option<crate::prior::DepthPrior>,
@@ -276,6 +283,15 @@ impl Slam {
         let corr_config = config.corr;
         let (operator, encoders) = Self::operator_for(&config, tuning, stride)?;
         let buffer = config.video.buffer;
+        let places = if config.backend.retrieval_for(mode) {
+            Some(PlaceEncoder::new(
+                crate::place::Vocabulary::builtin(),
+                config.backend.retrieval_features,
+            )?)
+        } else {
+            None
+        };
+        let n_words = places.as_ref().map_or(0, PlaceEncoder::n_words);
         let setup = Setup {
             config,
             tuning,
@@ -297,9 +313,10 @@ impl Slam {
             prep,
             shutter: RollingShutter::default(),
             tracker: Tracker::default(),
-            video: KeyframeBuffer::new(buffer),
+            video: KeyframeBuffer::new(buffer, n_words),
             frontend: Frontend::default(),
             backend: Backend::default(),
+            places,
             rounds,
             filler: TrajFiller::default(),
             prior: None,
@@ -417,6 +434,21 @@ impl Slam {
             image::imageops::thumbnail(&frame.image, self.setup.gw as u32, self.setup.gh as u32);
         self.stages.features += secs_since(t);
         color
+    }
+
+    /// `frame`'s bag-of-words vector for retrieval ([`places`]: ORB on its luma at input
+    /// resolution), when retrieval is on (timed as feature work).
+    fn keyframe_bow(
+        &mut self,
+        frame: &Frame,
+    ) -> Result<Option<crate::place::BowVector>, SlamError> {
+        let Some(encoder) = &self.places else {
+            return Ok(None);
+        };
+        let t = Instant::now();
+        let bow = encoder.encode(&image::imageops::grayscale(&frame.image))?;
+        self.stages.features += secs_since(t);
+        Ok(Some(bow))
     }
 
     /// The prior's metric depth for `frame` as grid inverse depths ([`depth_init::prior_disp`],
@@ -562,15 +594,19 @@ impl Slam {
         let first = previous.is_none();
         depth_init::stereo_start(&self.setup, &data, &mut disp, &mut known, first);
         let color = self.keyframe_color(frame);
-        let k = self.video.push(Keyframe {
-            data,
-            cam_from_world: pose,
-            disp,
-            known,
-            estimated: vec![false; self.setup.cells()],
-            frozen: false,
-            color,
-        });
+        let bow = self.keyframe_bow(frame)?;
+        let k = self.video.push(
+            Keyframe {
+                data,
+                cam_from_world: pose,
+                disp,
+                known,
+                estimated: vec![false; self.setup.cells()],
+                frozen: false,
+                color,
+            },
+            bow,
+        );
         self.filler.push(FrameRecord {
             tstamp_secs: frame.tstamp_secs,
             reference: k,
@@ -697,6 +733,7 @@ impl Slam {
             prior: self.prior.as_ref().map(crate::prior::DepthPrior::summary),
             memory_bytes,
             backend_proximity_edges: self.backend.proximity_edges,
+            backend_retrieval_edges: self.backend.retrieval_edges,
             backend_passes: self.backend.passes,
             removed_keyframes: self.frontend.removed,
             warm_up_keyframes: self.frontend.warm_up_keyframes,

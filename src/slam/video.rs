@@ -21,9 +21,11 @@
 //! induced flow of `i`'s known cells in `j`, mixing the full motion and its translation only
 //! (`beta` on the full flow), averaged over both directions.
 
+use super::places::KeyframePlaces;
 use super::setup::Setup;
 use crate::features::FeatureMap;
 use crate::geometry::{Se3, transfer};
+use crate::place::BowVector;
 use crate::update::Luma;
 use glam::DVec2;
 use image::RgbImage;
@@ -110,6 +112,8 @@ pub(crate) struct KeyframeBuffer {
     keyframes: Vec<Keyframe>,
     /// Most keyframes that keep their images and features (`video.buffer`).
     active: usize,
+    /// The keyframes' bag-of-words vectors, indexed like the keyframes.
+    places: KeyframePlaces,
 }
 
 impl std::ops::Index<usize> for KeyframeBuffer {
@@ -126,11 +130,14 @@ impl std::ops::IndexMut<usize> for KeyframeBuffer {
 }
 
 impl KeyframeBuffer {
-    /// An empty buffer whose newest `active` keyframes keep their images and features.
-    pub fn new(active: usize) -> Self {
+    /// An empty buffer whose newest `active` keyframes keep their images and features, and
+    /// whose place database is for a vocabulary of `n_words` words (0 when no keyframe has a
+    /// bag-of-words vector).
+    pub fn new(active: usize, n_words: usize) -> Self {
         Self {
             keyframes: Vec::new(),
             active,
+            places: KeyframePlaces::new(n_words),
         }
     }
 
@@ -149,10 +156,12 @@ impl KeyframeBuffer {
         self.keyframes.iter()
     }
 
-    /// Appends `kf` and returns its index; beyond the buffer's count of active keyframes the
-    /// oldest active one is frozen (the frozen keyframes are the oldest ones).
-    pub fn push(&mut self, kf: Keyframe) -> usize {
+    /// Appends `kf` with its bag-of-words vector, if it has one, and returns its index;
+    /// beyond the buffer's count of active keyframes the oldest active one is frozen (the
+    /// frozen keyframes are the oldest ones; they keep their vectors).
+    pub fn push(&mut self, kf: Keyframe, bow: Option<BowVector>) -> usize {
         self.keyframes.push(kf);
+        self.places.push(bow);
         let k = self.keyframes.len() - 1;
         let first_active = self.first_active();
         if k + 1 - first_active > self.active {
@@ -161,9 +170,15 @@ impl KeyframeBuffer {
         k
     }
 
-    /// Removes keyframe `k`; later ones shift down by one.
+    /// Removes keyframe `k` and its place entry; later ones shift down by one.
     pub fn remove(&mut self, k: usize) -> Keyframe {
+        self.places.remove(k);
         self.keyframes.remove(k)
+    }
+
+    /// The keyframes' place database, indexed like the keyframes.
+    pub fn places(&self) -> &KeyframePlaces {
+        &self.places
     }
 
     /// The oldest keyframe still in the buffer: the frozen ones come first.
@@ -180,9 +195,13 @@ impl KeyframeBuffer {
             .collect()
     }
 
-    /// Bytes the keyframes hold.
+    /// Bytes the keyframes and their place database hold.
     pub fn memory_bytes(&self) -> usize {
-        self.keyframes.iter().map(Keyframe::memory_bytes).sum()
+        self.keyframes
+            .iter()
+            .map(Keyframe::memory_bytes)
+            .sum::<usize>()
+            + self.places.memory_bytes()
     }
 
     /// Mean induced flow (grid px) of keyframe `i`'s known cells under `j_from_i`; `None`
@@ -319,9 +338,9 @@ mod tests {
 
     #[test]
     fn the_oldest_active_keyframes_freeze_beyond_the_buffer_and_keep_pose_and_depths() {
-        let mut video = KeyframeBuffer::new(3);
+        let mut video = KeyframeBuffer::new(3, 0);
         for id in 0..5 {
-            assert_eq!(video.push(keyframe(id, Se3::IDENTITY)), id as usize);
+            assert_eq!(video.push(keyframe(id, Se3::IDENTITY), None), id as usize);
         }
         assert_eq!(video.first_active(), 2);
         assert!(video[0].frozen && video[1].frozen && !video[2].frozen);
@@ -334,7 +353,7 @@ mod tests {
         assert!(frozen < video[4].memory_bytes());
         assert_eq!(
             video.memory_bytes(),
-            2 * frozen + 3 * video[4].memory_bytes()
+            2 * frozen + 3 * video[4].memory_bytes() + video.places().memory_bytes()
         );
         let removed = video.remove(3);
         assert_eq!(removed.data.frame_id, 3);
@@ -343,19 +362,40 @@ mod tests {
     }
 
     #[test]
+    fn the_place_database_follows_keyframe_removal() {
+        let mut video = KeyframeBuffer::new(8, 16);
+        let bow = |w: u32| BowVector(vec![(w, 0.5), (w + 1, 0.5)]);
+        for id in 0..5 {
+            video.push(keyframe(id, Se3::IDENTITY), Some(bow(2 * id as u32)));
+        }
+        assert_eq!(video.places().len(), 5);
+        video.remove(1);
+        assert_eq!(video.places().len(), video.len());
+        for k in 0..video.len() {
+            let id = video[k].data.frame_id as u32;
+            assert_eq!(video.places().bow(k), Some(&bow(2 * id)), "keyframe {k}");
+        }
+        // Keyframe 3 (frame 4) finds itself only under its new index.
+        video.push(keyframe(5, Se3::IDENTITY), Some(bow(8)));
+        let q = video.places().query(4, &|_| false);
+        assert_eq!(q.len(), 1);
+        assert_eq!((q[0].0, video[q[0].0].data.frame_id), (3, 4));
+    }
+
+    #[test]
     fn frame_distance_is_zero_at_the_same_pose_and_grows_with_translation() {
         let s = setup();
-        let mut video = KeyframeBuffer::new(8);
-        video.push(keyframe(0, Se3::IDENTITY));
-        video.push(keyframe(1, Se3::IDENTITY));
-        video.push(keyframe(
-            2,
-            Se3::from_translation(DVec3::new(0.1, 0.0, 0.0)),
-        ));
-        video.push(keyframe(
-            3,
-            Se3::from_translation(DVec3::new(0.2, 0.0, 0.0)),
-        ));
+        let mut video = KeyframeBuffer::new(8, 0);
+        video.push(keyframe(0, Se3::IDENTITY), None);
+        video.push(keyframe(1, Se3::IDENTITY), None);
+        video.push(
+            keyframe(2, Se3::from_translation(DVec3::new(0.1, 0.0, 0.0))),
+            None,
+        );
+        video.push(
+            keyframe(3, Se3::from_translation(DVec3::new(0.2, 0.0, 0.0))),
+            None,
+        );
         assert_eq!(video.frame_distance(&s, 0, 1), 0.0);
         // A sideways move of t at inverse depth d shifts every pixel by fx · t · d.
         let d02 = video.frame_distance(&s, 0, 2);
@@ -363,10 +403,10 @@ mod tests {
         assert!((video.frame_distance(&s, 2, 0) - d02).abs() < 1e-12);
         assert!(video.frame_distance(&s, 0, 3) > d02);
         // Behind the camera: unobservable.
-        video.push(keyframe(
-            4,
-            Se3::from_translation(DVec3::new(0.0, 0.0, -5.0)),
-        ));
+        video.push(
+            keyframe(4, Se3::from_translation(DVec3::new(0.0, 0.0, -5.0))),
+            None,
+        );
         assert_eq!(video.frame_distance(&s, 0, 4), f64::INFINITY);
     }
 }
