@@ -71,7 +71,7 @@ enum Command {
     Batch(BatchArgs),
     /// Score an estimated trajectory against ground truth (ATE, rotation error, RPE), as evo does.
     Eval(EvalArgs),
-    /// Benchmarks of the compute kernels (corr, ba, net, orb).
+    /// Benchmarks of the compute kernels (corr, ba, net, orb, place).
     Bench(BenchArgs),
     /// Show GPU adapters, their limits and features, and whether ONNX Runtime was found.
     Info(InfoArgs),
@@ -360,7 +360,7 @@ struct EvalArgs {
 
 #[derive(Args, Debug)]
 struct BenchArgs {
-    /// What to benchmark: corr, ba, net or orb.
+    /// What to benchmark: corr, ba, net, orb or place.
     what: String,
     /// Timed runs per figure (default: the benchmark's own).
     #[arg(long)]
@@ -375,6 +375,16 @@ struct BenchArgs {
     /// orb only: the frame to time (default: the first TUM fr1/xyz frame under DENSA_DATA).
     #[arg(long)]
     image: Option<PathBuf>,
+    /// place only: database sizes, keyframes, comma-separated (default 1000,10000).
+    #[arg(long, value_delimiter = ',')]
+    sizes: Option<Vec<usize>>,
+    /// place only: descriptors per synthetic keyframe (default 700).
+    #[arg(long)]
+    descriptors: Option<usize>,
+    /// place only: random descriptors instead of perturbed ORB descriptors of TUM fr1/xyz
+    /// frames (no data needed).
+    #[arg(long)]
+    random: bool,
 }
 
 #[derive(Args, Debug)]
@@ -1102,7 +1112,29 @@ fn bench(a: &BenchArgs, backend: BackendRequest) -> Result<()> {
             }
             Ok(())
         }
-        other => bail!("unknown benchmark `{other}`: expected corr, ba, net or orb"),
+        "place" => {
+            use densa::app::bench::place::{DescriptorSource, PlaceBenchOptions, run};
+            let defaults = PlaceBenchOptions::default();
+            let options = PlaceBenchOptions {
+                sizes: a.sizes.clone().unwrap_or(defaults.sizes.clone()),
+                descriptors: a.descriptors.unwrap_or(defaults.descriptors),
+                source: if a.random {
+                    DescriptorSource::Random
+                } else {
+                    DescriptorSource::Tum
+                },
+                repeats: a.repeats.unwrap_or(defaults.repeats),
+                ..defaults
+            };
+            let report = run(&options)?;
+            if a.json {
+                out!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                out_raw!("{}", report.table());
+            }
+            Ok(())
+        }
+        other => bail!("unknown benchmark `{other}`: expected corr, ba, net, orb or place"),
     }
 }
 

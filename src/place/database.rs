@@ -4,7 +4,9 @@
 //! §VII-A; `KeyFrameDatabase::DetectLoopCandidates`, `LoopClosing::DetectLoop`).
 //!
 //! - **Score** of an entry: DBoW2's L1 score ([`BowVector::score`]), accumulated word by word
-//!   from the inverted lists, so a query costs the length of the lists of its words.
+//!   from the inverted lists, so a query costs the length of the lists of its words. The lists
+//!   hold *slots* (dense indices of the entries, reused after a removal), so that the scores
+//!   accumulate in an array rather than a map.
 //! - **Candidates** ([`PlaceDatabase::candidates`]): the entries that share at least
 //!   `min_common_ratio` of the most words any entry shares with the query and score at least
 //!   `min_score` (the caller passes the lowest score of the query's own neighbours, ORB-SLAM's
@@ -53,11 +55,20 @@ impl Default for CandidateParams {
     }
 }
 
+/// A dense index of an entry in the inverted lists.
+type Slot = u32;
+
 /// The inverted index over the entries' bag-of-words vectors.
 #[derive(Clone, Debug, Default)]
 pub struct PlaceDatabase {
-    inverted: Vec<Vec<(EntryId, f32)>>,
-    bows: BTreeMap<EntryId, BowVector>,
+    /// Per word, the slots holding it with their values.
+    inverted: Vec<Vec<(Slot, f32)>>,
+    /// Per entry, its slot and vector.
+    bows: BTreeMap<EntryId, (Slot, BowVector)>,
+    /// The entry of each slot (meaningful while the slot is in use).
+    slots: Vec<EntryId>,
+    /// Slots free for reuse.
+    free: Vec<Slot>,
 }
 
 impl PlaceDatabase {
@@ -66,6 +77,8 @@ impl PlaceDatabase {
         Self {
             inverted: vec![Vec::new(); n_words],
             bows: BTreeMap::new(),
+            slots: Vec::new(),
+            free: Vec::new(),
         }
     }
 
@@ -81,60 +94,71 @@ impl PlaceDatabase {
 
     /// The vector of `entry`.
     pub fn bow(&self, entry: EntryId) -> Option<&BowVector> {
-        self.bows.get(&entry)
+        self.bows.get(&entry).map(|b| &b.1)
     }
 
     /// Adds (or replaces) `entry` with vector `bow`.
     pub fn add(&mut self, entry: EntryId, bow: BowVector) {
         self.remove(entry);
+        let slot = match self.free.pop() {
+            Some(s) => {
+                self.slots[s as usize] = entry;
+                s
+            }
+            None => {
+                self.slots.push(entry);
+                (self.slots.len() - 1) as Slot
+            }
+        };
         for &(w, v) in &bow.0 {
             let w = w as usize;
             if w >= self.inverted.len() {
                 self.inverted.resize(w + 1, Vec::new());
             }
-            self.inverted[w].push((entry, v));
+            self.inverted[w].push((slot, v));
         }
-        self.bows.insert(entry, bow);
+        self.bows.insert(entry, (slot, bow));
     }
 
     /// Removes `entry` (nothing if absent).
     pub fn remove(&mut self, entry: EntryId) {
-        if let Some(bow) = self.bows.remove(&entry) {
+        if let Some((slot, bow)) = self.bows.remove(&entry) {
             for &(w, _) in &bow.0 {
-                self.inverted[w as usize].retain(|e| e.0 != entry);
+                self.inverted[w as usize].retain(|e| e.0 != slot);
             }
+            self.free.push(slot);
         }
     }
 
     /// Every entry sharing a word with `bow`, except those `exclude` names, with its score and
     /// the number of shared words, by increasing entry.
     pub fn query(&self, bow: &BowVector, exclude: &dyn Fn(EntryId) -> bool) -> Vec<PlaceMatch> {
-        let mut acc: BTreeMap<EntryId, (f64, usize)> = BTreeMap::new();
-        let mut touched: Vec<(EntryId, f64)> = Vec::new();
+        // Per slot: the score sum and the shared words (a free slot is in no list).
+        let mut acc: Vec<(f64, usize)> = vec![(0.0, 0); self.slots.len()];
         for &(w, q) in &bow.0 {
             let Some(list) = self.inverted.get(w as usize) else {
                 continue;
             };
             let q = f64::from(q);
-            for &(e, v) in list {
+            for &(slot, v) in list {
                 let v = f64::from(v);
-                touched.push((e, q.abs() + v.abs() - (q - v).abs()));
+                let a = &mut acc[slot as usize];
+                a.0 += q.abs() + v.abs() - (q - v).abs();
+                a.1 += 1;
             }
         }
-        touched.sort_unstable_by_key(|t| t.0);
-        for (e, s) in touched {
-            let a = acc.entry(e).or_insert((0.0, 0));
-            a.0 += s;
-            a.1 += 1;
-        }
-        acc.into_iter()
-            .filter(|(e, _)| !exclude(*e))
-            .map(|(entry, (s, common_words))| PlaceMatch {
+        let mut out: Vec<PlaceMatch> = acc
+            .into_iter()
+            .zip(&self.slots)
+            .filter(|(a, e)| a.1 > 0 && !exclude(**e))
+            .map(|((s, common_words), &entry)| PlaceMatch {
                 entry,
                 score: 0.5 * s,
                 common_words,
             })
-            .collect()
+            .collect();
+        out.sort_unstable_by_key(|m| m.entry);
+        out
     }
 
     /// The best `n` entries by score (ties by increasing entry), except those `exclude` names.
@@ -202,12 +226,13 @@ impl PlaceDatabase {
         self.inverted.len()
     }
 
-    /// The entries holding `word`.
-    pub fn entries_with(&self, word: WordId) -> &[(EntryId, f32)] {
+    /// The entries holding `word`, with their values.
+    pub fn entries_with(&self, word: WordId) -> impl Iterator<Item = (EntryId, f32)> + '_ {
         self.inverted
             .get(word as usize)
-            .map(|v| v.as_slice())
-            .unwrap_or(&[])
+            .into_iter()
+            .flatten()
+            .map(|&(slot, v)| (self.slots[slot as usize], v))
     }
 }
 
@@ -295,7 +320,16 @@ mod tests {
         db.remove(10);
         assert_eq!(db.query(&q, &|_| false).len(), 1);
         assert_eq!(db.len(), 2);
-        assert!(db.entries_with(0).is_empty());
+        assert!(db.entries_with(0).next().is_none());
+        // A freed slot is reused and the new entry scores as its own vector.
+        db.add(13, a.clone());
+        let m = db.query(&q, &|_| false);
+        assert_eq!(m.iter().map(|m| m.entry).collect::<Vec<_>>(), vec![11, 13]);
+        assert!((m[1].score - q.score(&a)).abs() < 1e-6);
+        assert_eq!(
+            db.entries_with(3).map(|e| e.0).collect::<Vec<_>>(),
+            vec![11, 13]
+        );
     }
 
     #[test]

@@ -162,10 +162,12 @@ pub struct Vocabulary {
 /// The default vocabulary's file, relative to the repository (models/README.md).
 pub const BUILTIN_PATH: &str = "models/vocab/densa_orb_k10_l4.bin";
 
+/// The default vocabulary's bytes ([`BUILTIN_PATH`]), built into densa.
+pub const BUILTIN_BYTES: &[u8] = include_bytes!("../../models/vocab/densa_orb_k10_l4.bin");
+
 static BUILTIN: std::sync::LazyLock<std::sync::Arc<Vocabulary>> = std::sync::LazyLock::new(|| {
     std::sync::Arc::new(
-        Vocabulary::from_bytes(include_bytes!("../../models/vocab/densa_orb_k10_l4.bin"))
-            .expect("the committed vocabulary parses"),
+        Vocabulary::from_bytes(BUILTIN_BYTES).expect("the committed vocabulary parses"),
     )
 });
 
