@@ -510,7 +510,9 @@ pub struct BackendConfig {
     /// bag-of-words vectors (ORB descriptors of each keyframe through the built-in vocabulary,
     /// [`crate::place`]), found whatever the current poses are (DPV-SLAM's image-retrieval loop
     /// closure, the `backend.rs` module docs). Default unset: off in every mode
-    /// ([`BackendConfig::retrieval_for`]); `docs/defaults.md` has the dev-suite figures.
+    /// ([`BackendConfig::retrieval_for`]). Chosen on the dev suite (`docs/defaults.md`): in
+    /// mono the mean ATE halves (54.9 -> 27.1 mm; fr1/xyz 58.9 -> 14.1 mm) but fr1/rpy's
+    /// rotation error grows by 19 %; in rgbd, prior and stereo the mean ATE gets no better.
     pub retrieval: Option<bool>,
     /// Least bag-of-words score of a retrieval edge (the absolute floor under the relative
     /// threshold `retrieval_neighbour_factor`), in `[0, 1]`. Default
@@ -519,10 +521,12 @@ pub struct BackendConfig {
     /// A retrieval candidate of keyframe `i` must score at least this factor of the lowest
     /// score of `i`'s temporal neighbours `i ± 1, i ± 2` (ORB-SLAM's normalisation by the
     /// covisible keyframes, T-RO 2015 §VII-A, with factor 1). Default
-    /// [`DEFAULT_RETRIEVAL_NEIGHBOUR_FACTOR`].
+    /// [`DEFAULT_RETRIEVAL_NEIGHBOUR_FACTOR`]: with 1 and two edges per keyframe fr1/rpy rgbd
+    /// got 12.5 -> 16.1 mm, with 1.2 and one 12.8 mm (`docs/defaults.md`).
     pub retrieval_neighbour_factor: f64,
-    /// Retrieval edges kept per keyframe at most, the best-scoring first. Default
-    /// [`DEFAULT_RETRIEVAL_PER_KEYFRAME`].
+    /// Retrieval pairs kept per keyframe at most, the best-scoring first. Default
+    /// [`DEFAULT_RETRIEVAL_PER_KEYFRAME`] (with `retrieval_neighbour_factor`,
+    /// `docs/defaults.md`).
     pub retrieval_per_keyframe: usize,
     /// ORB features per keyframe for its bag-of-words vector, at input resolution. Default
     /// [`DEFAULT_RETRIEVAL_FEATURES`].
@@ -532,9 +536,9 @@ pub struct BackendConfig {
 /// Default [`BackendConfig::retrieval_min_score`].
 pub const DEFAULT_RETRIEVAL_MIN_SCORE: f64 = 0.05;
 /// Default [`BackendConfig::retrieval_neighbour_factor`].
-pub const DEFAULT_RETRIEVAL_NEIGHBOUR_FACTOR: f64 = 1.0;
+pub const DEFAULT_RETRIEVAL_NEIGHBOUR_FACTOR: f64 = 1.2;
 /// Default [`BackendConfig::retrieval_per_keyframe`].
-pub const DEFAULT_RETRIEVAL_PER_KEYFRAME: usize = 2;
+pub const DEFAULT_RETRIEVAL_PER_KEYFRAME: usize = 1;
 /// Default [`BackendConfig::retrieval_features`].
 pub const DEFAULT_RETRIEVAL_FEATURES: usize = 500;
 
