@@ -92,6 +92,36 @@ enum VocabCommand {
     /// Train a bag-of-words vocabulary on the ORB features of images (files, or folders searched
     /// for .png/.jpg).
     Train(VocabTrainArgs),
+    /// Precision and recall of place recognition on a sequence with ground truth (a true loop:
+    /// the two cameras within --max-distance-m and --max-angle-deg).
+    Eval(VocabEvalArgs),
+}
+
+#[derive(Args, Debug)]
+struct VocabEvalArgs {
+    /// Dataset folder.
+    dir: PathBuf,
+    /// Dataset layout: tum, euroc, kitti or folder.
+    #[arg(long, default_value = "tum")]
+    format: String,
+    /// Vocabulary file (.bin, or ORB-SLAM's ORBvoc.txt); default: the built-in one.
+    #[arg(long)]
+    vocab: Option<PathBuf>,
+    /// Query every n-th frame.
+    #[arg(long, default_value_t = 5)]
+    every: usize,
+    /// Frames of the last this many seconds before a query are not searched.
+    #[arg(long, default_value_t = 3.0)]
+    exclude_secs: f64,
+    /// Largest distance of a true loop, metres.
+    #[arg(long, default_value_t = 0.3)]
+    max_distance_m: f64,
+    /// Largest angle of a true loop, degrees.
+    #[arg(long, default_value_t = 30.0)]
+    max_angle_deg: f64,
+    /// Print JSON (every query and the curve).
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Args, Debug)]
@@ -598,6 +628,7 @@ fn dispatch(cli: &Cli) -> Result<()> {
         Command::Config(a) => print_config(a),
         Command::Vocab(a) => match &a.command {
             VocabCommand::Train(t) => vocab_train(t, cli.quiet),
+            VocabCommand::Eval(e) => vocab_eval(e, cli.quiet),
         },
     }
 }
@@ -1001,6 +1032,64 @@ fn eval(a: &EvalArgs) -> Result<()> {
         out!("{}", serde_json::to_string_pretty(&report)?);
     } else {
         out!("{}", report.to_table());
+    }
+    Ok(())
+}
+
+fn vocab_eval(a: &VocabEvalArgs, quiet: bool) -> Result<()> {
+    let format: densa::io::DatasetFormat = a.format.parse()?;
+    let options = densa::io::LoadOptions {
+        load_right: false,
+        load_depth: false,
+        ..densa::io::LoadOptions::default()
+    };
+    let dataset = densa::io::open_dataset(&a.dir, format, &options)
+        .with_context(|| format!("opening {}", a.dir.display()))?;
+    let vocab = match &a.vocab {
+        Some(p) => std::sync::Arc::new(densa::place::Vocabulary::load_any(p)?),
+        None => densa::place::Vocabulary::builtin(),
+    };
+    let params = densa::place::eval::PlaceEvalParams {
+        every: a.every,
+        exclude_secs: a.exclude_secs,
+        max_distance_m: a.max_distance_m,
+        max_angle_deg: a.max_angle_deg,
+        ..Default::default()
+    };
+    let n = dataset.len().div_ceil(a.every.max(1));
+    let bar = if quiet {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(n as u64)
+    };
+    let thresholds: Vec<f64> = (0..=12).map(|k| 0.3 + 0.1 * k as f64).collect();
+    let report =
+        densa::place::eval::evaluate(dataset.as_ref(), &vocab, &params, &thresholds, &|q| {
+            bar.set_position(q as u64 + 1)
+        })
+        .map_err(|e| anyhow::anyhow!(e))?;
+    bar.finish_and_clear();
+    if a.json {
+        out!("{}", serde_json::to_string_pretty(&report)?);
+        return Ok(());
+    }
+    out!(
+        "{} queries, {} with a true loop in the database (within {} m and {}°)",
+        report.queries,
+        report.queries_with_loop,
+        a.max_distance_m,
+        a.max_angle_deg
+    );
+    out!("| η threshold | detections | precision | recall |");
+    out!("|---|---|---|---|");
+    for p in &report.curve {
+        out!(
+            "| {:.1} | {} | {:.3} | {:.3} |",
+            p.threshold,
+            p.detections,
+            p.precision,
+            p.recall
+        );
     }
     Ok(())
 }

@@ -294,3 +294,64 @@ fn config_refuses_a_removed_key_naming_it() {
         "stderr: {stderr}"
     );
 }
+
+#[test]
+fn vocab_train_writes_a_vocabulary_that_loads_and_names_bad_inputs() {
+    let dir = tempfile::tempdir().unwrap();
+    let images = dir.path().join("images");
+    std::fs::create_dir(&images).unwrap();
+    let scene = densa::sim::SimScene::new(&densa::sim::SimConfig {
+        width: 320,
+        height: 240,
+        frames: 3,
+        ..Default::default()
+    })
+    .unwrap();
+    for i in 0..3 {
+        scene
+            .render(i)
+            .unwrap()
+            .rgb
+            .save(images.join(format!("{i}.png")))
+            .unwrap();
+    }
+    let out_path = dir.path().join("v.bin");
+    let out = densa(&[
+        "-q",
+        "vocab",
+        "train",
+        images.to_str().unwrap(),
+        "--out",
+        out_path.to_str().unwrap(),
+        "--k",
+        "4",
+        "--levels",
+        "3",
+        "--features",
+        "300",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v = densa::place::Vocabulary::load(&out_path).unwrap();
+    assert_eq!((v.k(), v.levels()), (4, 3));
+    assert!(v.n_words() > 16, "{} words", v.n_words());
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        stdout.contains("from") && stdout.contains("3 images"),
+        "{stdout}"
+    );
+    let missing = dir.path().join("nothing_here");
+    let out = densa(&[
+        "-q",
+        "vocab",
+        "train",
+        missing.to_str().unwrap(),
+        "--out",
+        "x.bin",
+    ]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("nothing_here"));
+}

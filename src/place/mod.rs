@@ -10,6 +10,7 @@
 //!   candidates, covisibility groups, consistency) and §V-C (relocalisation candidates).
 
 pub mod database;
+pub mod eval;
 pub mod train;
 pub mod vocab;
 

@@ -457,12 +457,12 @@ impl Vocabulary {
             if level as usize > levels {
                 return Err(format!("node {i}: deeper than {levels} levels"));
             }
-            for c in fc..fc + nc {
-                if nodes[c].parent != u32::MAX {
+            for (c, child) in nodes.iter_mut().enumerate().skip(fc).take(nc) {
+                if child.parent != u32::MAX {
                     return Err(format!("node {c} has two parents"));
                 }
-                nodes[c].parent = i as u32;
-                nodes[c].level = level;
+                child.parent = i as u32;
+                child.level = level;
             }
             if !nodes[i].weight.is_finite() {
                 return Err(format!(

@@ -78,6 +78,10 @@ pub struct LoopClosure {
     pub scale: f64,
 }
 
+/// A verified loop: the candidate keyframe, `S: world_K → world_L` and the
+/// `(keypoint of K, loop point)` matches.
+type VerifiedLoop = (KeyFrameId, Sim3, Vec<(usize, PointId)>);
+
 /// Place recognition and loop correction for the sparse map (module docs).
 pub struct LoopCloser {
     vocab: Arc<Vocabulary>,
@@ -192,11 +196,7 @@ impl LoopCloser {
 
     /// Detection and verification: the candidate, `S` and the `(keypoint of kf, loop point)`
     /// matches.
-    fn detect(
-        &mut self,
-        map: &SparseMap,
-        kf: KeyFrameId,
-    ) -> Option<(KeyFrameId, Sim3, Vec<(usize, PointId)>)> {
+    fn detect(&mut self, map: &SparseMap, kf: KeyFrameId) -> Option<VerifiedLoop> {
         if map.keyframes.len() <= MIN_KEYFRAMES_BETWEEN
             || self
                 .last_loop

@@ -129,12 +129,12 @@ pub fn optimise(
                     let g: f64 = (0..7).map(|m| ja[a][m] * r[m]).sum();
                     grad[ba * d + a] += e.weight * g;
                     for (bb, jb) in &jac {
-                        for b in 0..d {
+                        for (b, jbb) in jb.iter().enumerate().take(d) {
                             let (row, col) = (ba * d + a, bb * d + b);
                             if row < col {
                                 continue;
                             }
-                            let h: f64 = (0..7).map(|m| ja[a][m] * jb[b][m]).sum();
+                            let h: f64 = (0..7).map(|m| ja[a][m] * jbb[m]).sum();
                             *hess.entry((row, col)).or_insert(0.0) += e.weight * h;
                         }
                     }
