@@ -531,7 +531,16 @@ pub struct BackendConfig {
     /// ORB features per keyframe for its bag-of-words vector, at input resolution. Default
     /// [`DEFAULT_RETRIEVAL_FEATURES`].
     pub retrieval_features: usize,
+    /// Largest angle between the current orientations of a retrieval pair's keyframes,
+    /// degrees: views turned further apart than this share too little of the scene to be
+    /// the same place, whatever their images' words say (a drift of orientation stays well
+    /// under it). 180 keeps every pair. Default [`DEFAULT_RETRIEVAL_MAX_ANGLE_DEG`].
+    pub retrieval_max_angle_deg: f64,
 }
+
+/// Default [`BackendConfig::retrieval_max_angle_deg`]: the angle of a true loop in
+/// `densa vocab eval`.
+pub const DEFAULT_RETRIEVAL_MAX_ANGLE_DEG: f64 = 30.0;
 
 /// Default [`BackendConfig::retrieval_min_score`].
 pub const DEFAULT_RETRIEVAL_MIN_SCORE: f64 = 0.05;
@@ -558,6 +567,7 @@ impl Default for BackendConfig {
             retrieval_neighbour_factor: DEFAULT_RETRIEVAL_NEIGHBOUR_FACTOR,
             retrieval_per_keyframe: DEFAULT_RETRIEVAL_PER_KEYFRAME,
             retrieval_features: DEFAULT_RETRIEVAL_FEATURES,
+            retrieval_max_angle_deg: DEFAULT_RETRIEVAL_MAX_ANGLE_DEG,
         }
     }
 }
@@ -953,6 +963,13 @@ impl SlamConfig {
             1,
         )?;
         check_min("backend.retrieval_features", b.retrieval_features, 1)?;
+        if !(0.0..=180.0).contains(&b.retrieval_max_angle_deg) {
+            return Err(invalid(
+                "backend.retrieval_max_angle_deg",
+                "an angle in [0, 180] degrees",
+                b.retrieval_max_angle_deg.to_string(),
+            ));
+        }
         let g = &self.graph;
         if !(g.beta.is_finite() && (0.0..=1.0).contains(&g.beta)) {
             return Err(invalid(

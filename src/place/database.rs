@@ -133,17 +133,18 @@ impl PlaceDatabase {
     /// Every entry sharing a word with `bow`, except those `exclude` names, with its score and
     /// the number of shared words, by increasing entry.
     pub fn query(&self, bow: &BowVector, exclude: &dyn Fn(EntryId) -> bool) -> Vec<PlaceMatch> {
-        // Per slot: the score sum and the shared words (a free slot is in no list).
-        let mut acc: Vec<(f64, usize)> = vec![(0.0, 0); self.slots.len()];
+        // Per slot: the score sum and the shared words (a free slot is in no list). With the
+        // values of both vectors non-negative (TF-IDF), `|a| + |b| − |a − b| = 2 min(a, b)`,
+        // so the score is the sum of the minima.
+        let mut acc: Vec<(f32, u32)> = vec![(0.0, 0); self.slots.len()];
         for &(w, q) in &bow.0 {
             let Some(list) = self.inverted.get(w as usize) else {
                 continue;
             };
-            let q = f64::from(q);
+            let q = q.abs();
             for &(slot, v) in list {
-                let v = f64::from(v);
                 let a = &mut acc[slot as usize];
-                a.0 += q.abs() + v.abs() - (q - v).abs();
+                a.0 += q.min(v.abs());
                 a.1 += 1;
             }
         }
@@ -153,8 +154,8 @@ impl PlaceDatabase {
             .filter(|(a, e)| a.1 > 0 && !exclude(**e))
             .map(|((s, common_words), &entry)| PlaceMatch {
                 entry,
-                score: 0.5 * s,
-                common_words,
+                score: f64::from(s),
+                common_words: common_words as usize,
             })
             .collect();
         out.sort_unstable_by_key(|m| m.entry);

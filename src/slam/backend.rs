@@ -123,7 +123,8 @@ impl Backend {
 
 /// The retrieval edges of a pass over keyframes `start..end` (module docs,
 /// [`super::places::KeyframePlaces::retrieval_pairs`]): pairs at least `radius + 2` (and
-/// `backend.min_gap`) keyframes apart, by decreasing score, both directions of each, at most
+/// `backend.min_gap`) keyframes apart whose current orientations differ by at most
+/// `backend.retrieval_max_angle_deg`, by decreasing score, both directions of each, at most
 /// `budget` edges.
 pub(crate) fn retrieval_edges(
     setup: &Setup,
@@ -139,10 +140,19 @@ pub(crate) fn retrieval_edges(
         per_keyframe: b.retrieval_per_keyframe,
         min_gap: (b.radius + 2).max(b.min_gap),
     };
+    let max_angle_rad = b.retrieval_max_angle_deg.to_radians();
+    let keyframes: Vec<&super::video::Keyframe> = video.iter().collect();
     video
         .places()
         .retrieval_pairs(start, end, &params)
         .into_iter()
+        .filter(|p| {
+            let (a, c) = (
+                &keyframes[p.i].cam_from_world,
+                &keyframes[p.j].cam_from_world,
+            );
+            (a.rotation * c.rotation.inverse()).angle() <= max_angle_rad
+        })
         .take(budget / 2)
         .flat_map(|p| [(p.i, p.j), (p.j, p.i)])
         .collect()

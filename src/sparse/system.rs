@@ -20,7 +20,9 @@
 //!    ([`super::search::match_local_points`]) and the pose refined again.
 //! 4. **Loss and relocalisation.** A frame with fewer than
 //!    [`SparseConfig::min_tracked_inliers`] inliers is lost. A lost frame is matched by
-//!    descriptor against the keyframes, newest first; with depth, a RANSAC of rigid fits to
+//!    descriptor against keyframes: the place database's candidates first
+//!    ([`super::loop_closing::LoopCloser::relocalisation_candidates`], with loop closing on),
+//!    then the newest ones; with depth, a RANSAC of rigid fits to
 //!    the 3-D–3-D matches gives the pose guess (without, the keyframe's pose does), motion-only
 //!    BA refines it, and the local map must then give 50 inliers.
 //! 5. **Keyframes** (ORB-SLAM2 §V-A, "keyframe insertion"). A tracked frame becomes a
@@ -29,7 +31,9 @@
 //!    are unmatched), and more than 15, except in the [`SparseConfig::relocalisation_frames`]
 //!    frames after a relocalisation. With depth, the new keyframe makes a point of every close keypoint without
 //!    one and of the nearest others up to 100 in all. Local mapping ([`LocalMapper`]) then
-//!    runs on it before the next frame.
+//!    runs on it before the next frame, then loop closing ([`super::loop_closing`],
+//!    [`SparseConfig::loop_closing`]): when a loop closes, a global BA over every keyframe
+//!    follows and the frame takes its keyframe's corrected pose.
 //!
 //! # Trajectory
 //! Each frame's pose is stored relative to its reference keyframe and composed with that
