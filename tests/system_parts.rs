@@ -492,11 +492,13 @@ fn config_commented_toml_round_trips_for_every_preset_and_mode() {
     assert_eq!(mono.system.backend_iters, Some(20));
     assert_eq!(rgbd.backend.proximity, Some(true));
     assert_eq!(mono.backend.proximity, Some(false));
+    assert_eq!(mono.backend.retrieval, Some(false));
     let mut back = mono.clone();
     back.system.frontend_iters = None;
     back.system.reuse_tol_cells = None;
     back.system.backend_iters = None;
     back.backend.proximity = None;
+    back.backend.retrieval = None;
     assert_eq!(back, SlamConfig::tum());
 }
 

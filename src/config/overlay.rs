@@ -70,6 +70,7 @@ pub(super) fn key_reference() -> Result<toml::Table, ConfigError> {
     r.system.reuse_tol_cells = Some(DEFAULT_REUSE_TOL_CELLS);
     r.backend.every = Some(1);
     r.backend.proximity = Some(true);
+    r.backend.retrieval = Some(true);
     r.update.weights = Some(std::path::PathBuf::from("weights"));
     r.update.threads = Some(1);
     to_table(&r)
