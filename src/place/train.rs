@@ -3,12 +3,13 @@
 //! [`Vocabulary::train`].
 
 use super::vocab::{VocabError, VocabParams, Vocabulary};
+use crate::io::folder::IMAGE_EXTENSIONS;
 use crate::sparse::{Descriptor, OrbConfig, OrbExtractor};
 use rayon::prelude::*;
 use std::path::{Path, PathBuf};
 
-/// The image files under `inputs` (files as given; folders searched recursively for `.png`,
-/// `.jpg`, `.jpeg`), sorted, so the training set does not depend on directory order.
+/// The image files under `inputs` (files as given; folders searched recursively for the
+/// extensions of [`IMAGE_EXTENSIONS`]), sorted, so the training set does not depend on directory order.
 pub fn collect_images(inputs: &[PathBuf]) -> Result<Vec<PathBuf>, VocabError> {
     fn walk(dir: &Path, out: &mut Vec<PathBuf>) -> Result<(), VocabError> {
         let entries = std::fs::read_dir(dir).map_err(|source| VocabError::Io {
@@ -21,8 +22,8 @@ pub fn collect_images(inputs: &[PathBuf]) -> Result<Vec<PathBuf>, VocabError> {
                 walk(&p, out)?;
             } else if p
                 .extension()
-                .and_then(|x| x.to_str())
-                .is_some_and(|x| matches!(x.to_ascii_lowercase().as_str(), "png" | "jpg" | "jpeg"))
+                .map(|x| x.to_string_lossy().to_ascii_lowercase())
+                .is_some_and(|x| IMAGE_EXTENSIONS.contains(&x.as_str()))
             {
                 out.push(p);
             }

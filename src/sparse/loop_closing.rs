@@ -270,27 +270,19 @@ impl LoopCloser {
                 if good(a.points[i]).is_none() {
                     continue;
                 }
-                let mut best = (u32::MAX, usize::MAX);
-                let mut second = u32::MAX;
-                for &j in ib {
-                    if good(b.points[j]).is_none() {
-                        continue;
-                    }
-                    let d =
-                        super::hamming_distance(&a.frame.descriptors[i], &b.frame.descriptors[j]);
-                    if d < best.0 {
-                        second = best.0;
-                        best = (d, j);
-                    } else if d < second {
-                        second = d;
-                    }
-                }
-                if best.0 > TH_LOW || f64::from(best.0) >= 0.75 * f64::from(second) {
+                let Some((j, d, second, _, _)) =
+                    super::search::best_of(&b.frame, &a.frame.descriptors[i], ib, |j| {
+                        good(b.points[j]).is_some()
+                    })
+                else {
+                    continue;
+                };
+                if d > TH_LOW || f64::from(d) >= 0.75 * f64::from(second) {
                     continue;
                 }
-                let p = b.points[best.1].expect("checked above");
-                if best_for_point.get(&p).is_none_or(|&(_, d)| best.0 < d) {
-                    best_for_point.insert(p, (i, best.0));
+                let p = b.points[j].expect("checked above");
+                if best_for_point.get(&p).is_none_or(|&(_, bd)| d < bd) {
+                    best_for_point.insert(p, (i, d));
                 }
             }
         }
@@ -299,7 +291,6 @@ impl LoopCloser {
             .map(|(p, (i, _))| (i, p))
             .collect();
         pairs.sort_unstable();
-        pairs.dedup_by_key(|m| m.0);
         RotationHistogram::consistent(pairs, |&(i, p)| {
             let j = map.points[p].observation_in(candidate).unwrap_or(0);
             (

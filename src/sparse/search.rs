@@ -159,7 +159,7 @@ impl TrackedFrame {
 
 /// Best and second-best distance of `descriptor` among `candidates` of `frame` that pass
 /// `accept`; `(index, best, second, level of the best, level of the second)`.
-fn best_of(
+pub(super) fn best_of(
     frame: &SparseFrame,
     descriptor: &super::Descriptor,
     candidates: &[usize],
