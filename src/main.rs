@@ -168,9 +168,9 @@ struct DemoArgs {
     /// Output folder.
     #[arg(long, default_value = "out/demo")]
     out: PathBuf,
-    /// Number of frames.
-    #[arg(long, default_value_t = 100)]
-    frames: usize,
+    /// Number of frames (default 100; with --path vehicle one lap plus 1.5 s: 760 at 30 fps).
+    #[arg(long)]
+    frames: Option<usize>,
     /// Image width in pixels.
     #[arg(long, default_value_t = 320)]
     width: u32,
@@ -299,6 +299,8 @@ enum DemoPath {
     Orbit,
     /// A camera that does not move.
     Static,
+    /// A car-height camera driving a closed street loop (one lap is 23.8 s).
+    Vehicle,
 }
 
 /// Which pipeline a run uses.
@@ -648,15 +650,19 @@ fn backend_choice(cli: &Cli) -> BackendChoice {
 }
 
 fn demo(a: &DemoArgs, backend: &BackendChoice, quiet: bool) -> Result<()> {
+    let path = match a.path {
+        DemoPath::Handheld => SimPath::Handheld,
+        DemoPath::Orbit => SimPath::Orbit,
+        DemoPath::Static => SimPath::Static,
+        DemoPath::Vehicle => SimPath::Vehicle,
+    };
     let config = SimConfig {
         width: a.width,
         height: a.height,
-        frames: a.frames,
-        path: match a.path {
-            DemoPath::Handheld => SimPath::Handheld,
-            DemoPath::Orbit => SimPath::Orbit,
-            DemoPath::Static => SimPath::Static,
-        },
+        frames: a
+            .frames
+            .unwrap_or_else(|| path.default_frames(densa::sim::DEFAULT_FPS)),
+        path,
         seed: a.seed,
         ..SimConfig::default()
     };
@@ -697,7 +703,12 @@ fn demo(a: &DemoArgs, backend: &BackendChoice, quiet: bool) -> Result<()> {
     gt.write_tum(&a.out.join("groundtruth.tum"))?;
     write_ply(&a.out.join("points_gt.ply"), &cloud)?;
     out!(
-        "densa demo: synthetic room, {} frames of {}x{} ({:.2} s for the ground-truth cloud)",
+        "densa demo: synthetic {}, {} frames of {}x{} ({:.2} s for the ground-truth cloud)",
+        if path == SimPath::Vehicle {
+            "street"
+        } else {
+            "room"
+        },
         scene.len(),
         a.width,
         a.height,

@@ -92,6 +92,14 @@ impl So3 {
         }
     }
 
+    /// From a quaternion `[qx, qy, qz, qw]` that is already unit, taken as is (neither checked
+    /// nor normalised): for `const` rotations, whose norm a test should check.
+    pub const fn from_unit_xyzw(q_xyzw: [f64; 4]) -> Self {
+        Self {
+            q: DQuat::from_xyzw(q_xyzw[0], q_xyzw[1], q_xyzw[2], q_xyzw[3]),
+        }
+    }
+
     /// From storage order `[qx, qy, qz, qw]` (normalised here).
     pub fn from_xyzw(q_xyzw: [f64; 4]) -> Self {
         Self::from_quat(DQuat::from_xyzw(q_xyzw[0], q_xyzw[1], q_xyzw[2], q_xyzw[3]))

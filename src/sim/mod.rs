@@ -1,14 +1,24 @@
-//! Deterministic synthetic scenes: a textured room, exact camera poses, RGB, metric depth and a
-//! rectified stereo pair, for `densa demo`, tests and benchmarks.
+//! Deterministic synthetic scenes: a textured room or a street loop, exact camera poses, RGB,
+//! metric depth and a rectified stereo pair, for `densa demo`, tests and benchmarks.
 //!
-//! # Scene
-//! A 4 m x 3 m x 6 m room (x right, **y down**, z forward; floor at `y = +1.5`) with
+//! # Scenes
+//! The path preset picks the world ([`scene::World`]): the handheld, orbit and static paths
+//! are in the room, the vehicle path ([`SimPath::Vehicle`]) is on the street.
+//!
+//! **Room.** A 4 m x 3 m x 6 m room (x right, **y down**, z forward; floor at `y = +1.5`) with
 //! band-limited procedural textures on the walls, floor and objects (crates, a pedestal with a
 //! sphere, a floating sphere, a shelf). Two areas are deliberately low-texture: the ceiling and
 //! a uniform panel on the back wall ([`scene::PANEL_MIN_M`]..[`scene::PANEL_MAX_M`]). See
 //! [`scene`] and [`texture`]. The seed ([`SimConfig::seed`]) drives all colours and textures;
 //! the layout and the camera path are fixed by the preset, so the documented bounds hold for
 //! every seed.
+//!
+//! **Street** ([`street`], [`vehicle`]). A closed road loop (≈ 55 m x 37 m, a 167 m lap)
+//! around a block of buildings, with facades outside it, landmarks and poles; the camera rides
+//! 1.5 m above the road on a car driven at 7 m/s along an Ackermann path (clothoid corners)
+//! that returns to its start every [`vehicle::vehicle_lap_secs`] (23.8 s). Rays that hit nothing
+//! see a gradient sky with depth 0 (no surface). Stereo baselines up to
+//! [`MAX_STREET_BASELINE_M`] are accepted there.
 //!
 //! # Cameras
 //! - Pinhole, `fx = fy = `[`FOCAL_PER_WIDTH`]` · width`, `cx = (width − 1)/2`,
@@ -32,7 +42,9 @@ pub mod noise;
 pub mod path;
 pub mod render;
 pub mod scene;
+pub mod street;
 pub mod texture;
+pub mod vehicle;
 
 pub use dataset::SimDataset;
 pub use render::DepthMap;
@@ -41,15 +53,18 @@ use crate::geometry::{Intrinsics, Se3};
 use crate::trajectory::Trajectory;
 use glam::{DVec2, DVec3};
 use image::RgbImage;
-use scene::Room;
+use scene::{Room, World};
 
 /// Focal length over image width (a ~64° horizontal field of view, close to a Kinect's).
 pub const FOCAL_PER_WIDTH: f64 = 0.8;
 /// Largest accepted image side (pixels).
 pub const MAX_SIDE_PX: u32 = 8192;
-/// Largest accepted stereo baseline (metres): keeps the right camera clear of every surface
-/// (the paths keep [`path::MIN_CLEARANCE_M`] from everything).
+/// Largest accepted stereo baseline in the room (metres): keeps the right camera clear of every
+/// surface (the room's paths keep [`path::MIN_CLEARANCE_M`] from everything).
 pub const MAX_BASELINE_M: f64 = 0.3;
+/// Largest accepted stereo baseline on the street (metres): the camera keeps
+/// [`street::STREET_MIN_CLEARANCE_M`] from every building and landmark with it.
+pub const MAX_STREET_BASELINE_M: f64 = 1.0;
 /// Default image width (pixels).
 pub const DEFAULT_WIDTH_PX: u32 = 320;
 /// Default image height (pixels).
@@ -106,6 +121,28 @@ pub enum SimPath {
     Orbit,
     /// The first pose of [`SimPath::Handheld`], held still.
     Static,
+    /// A car-height camera on a vehicle driving the street loop ([`vehicle`]), in the street
+    /// scene ([`street`]).
+    Vehicle,
+}
+
+impl SimPath {
+    /// Largest accepted stereo baseline on this path's world (metres).
+    pub fn max_baseline_m(self) -> f64 {
+        match self {
+            SimPath::Vehicle => MAX_STREET_BASELINE_M,
+            _ => MAX_BASELINE_M,
+        }
+    }
+
+    /// Default number of frames: [`DEFAULT_FRAMES`], or one lap plus
+    /// [`vehicle::VEHICLE_EXTRA_SECS`] at `fps` on the vehicle path.
+    pub fn default_frames(self, fps: f64) -> usize {
+        match self {
+            SimPath::Vehicle => vehicle::vehicle_default_frames(fps),
+            _ => DEFAULT_FRAMES,
+        }
+    }
 }
 
 /// Configuration of a synthetic sequence.
@@ -122,7 +159,8 @@ pub struct SimConfig {
     pub fps: f64,
     /// Seed of the textures and colours (default 0).
     pub seed: u64,
-    /// Stereo baseline, metres, in `(0, `[`MAX_BASELINE_M`]`]` (default [`DEFAULT_BASELINE_M`]).
+    /// Stereo baseline, metres, in `(0, `[`SimPath::max_baseline_m`]`]` (0.3 m in the room,
+    /// 1 m on the street; default [`DEFAULT_BASELINE_M`]).
     pub baseline_m: f64,
     /// Camera path preset (default [`SimPath::Handheld`]).
     pub path: SimPath,
@@ -174,13 +212,14 @@ impl SimConfig {
         }
         if !(self.baseline_m.is_finite()
             && self.baseline_m > 0.0
-            && self.baseline_m <= MAX_BASELINE_M)
+            && self.baseline_m <= self.path.max_baseline_m())
         {
-            return bad(
-                "baseline_m",
-                "a value in (0, 0.3] metres",
-                self.baseline_m.to_string(),
-            );
+            let expected = if self.path == SimPath::Vehicle {
+                "a value in (0, 1] metres (street)"
+            } else {
+                "a value in (0, 0.3] metres (room)"
+            };
+            return bad("baseline_m", expected, self.baseline_m.to_string());
         }
         if !crate::io::RowTiming::is_valid_readout_s(self.readout_s) {
             return bad(
@@ -219,12 +258,12 @@ pub struct SimFrame {
     pub right_depth: Option<DepthMap>,
 }
 
-/// A synthetic sequence: the room, the camera path and the renderer.
+/// A synthetic sequence: the world (room or street), the camera path and the renderer.
 #[derive(Clone, Debug)]
 pub struct SimScene {
     config: SimConfig,
     intrinsics: Intrinsics,
-    room: Room,
+    world: World,
     light: DVec3,
 }
 
@@ -242,7 +281,10 @@ impl SimScene {
         Ok(Self {
             config: config.clone(),
             intrinsics,
-            room: Room::new(config.seed),
+            world: match config.path {
+                SimPath::Vehicle => World::Street(Box::new(street::Street::new(config.seed))),
+                _ => World::Room(Room::new(config.seed)),
+            },
             light: texture::light_dir(),
         })
     }
@@ -267,9 +309,25 @@ impl SimScene {
         self.intrinsics
     }
 
-    /// The room geometry and materials.
-    pub fn room(&self) -> &Room {
-        &self.room
+    /// The room geometry and materials (`None` on the street).
+    pub fn room(&self) -> Option<&Room> {
+        match &self.world {
+            World::Room(room) => Some(room),
+            World::Street(_) => None,
+        }
+    }
+
+    /// The street geometry and materials (`None` in the room).
+    pub fn street(&self) -> Option<&street::Street> {
+        match &self.world {
+            World::Street(street) => Some(street),
+            World::Room(_) => None,
+        }
+    }
+
+    /// The rendered world.
+    pub fn world(&self) -> &World {
+        &self.world
     }
 
     /// Timestamp of frame `i`, seconds (`i / fps`).
@@ -283,6 +341,7 @@ impl SimScene {
             SimPath::Handheld => path::handheld(t_secs),
             SimPath::Orbit => path::orbit(t_secs),
             SimPath::Static => path::handheld(0.0),
+            SimPath::Vehicle => vehicle::world_from_cam(t_secs),
         }
     }
 
@@ -296,10 +355,10 @@ impl SimScene {
         Se3::from_translation(DVec3::new(-self.config.baseline_m, 0.0, 0.0))
     }
 
-    /// Signed distance from a world point to the nearest wall or object (positive in free
-    /// space), metres.
+    /// Signed distance from a world point to the nearest surface: wall or object in the room;
+    /// road, building, landmark or pole on the street (positive in free space), metres.
     pub fn clearance_m(&self, p_world: DVec3) -> f64 {
-        self.room.clearance_m(p_world)
+        self.world.clearance_m(p_world)
     }
 
     /// Exact poses of all frames as a trajectory (`world_from_cam`, stamps `i / fps`).
@@ -346,7 +405,7 @@ impl SimScene {
     /// Renders with one pose per row (or a single pose for every row).
     fn render_rows(&self, world_from_cam_rows: &[Se3]) -> (RgbImage, DepthMap) {
         render::render_view(
-            &self.room,
+            &self.world,
             self.light,
             self.intrinsics,
             world_from_cam_rows,
@@ -542,5 +601,165 @@ mod tests {
             );
         }
         assert!(scene.points_from_depth(&frame, 0).is_err());
+    }
+
+    /// A small street scene on the vehicle path.
+    fn street_scene(width: u32, height: u32) -> SimScene {
+        SimScene::new(&SimConfig {
+            width,
+            height,
+            frames: vehicle::vehicle_default_frames(DEFAULT_FPS),
+            path: SimPath::Vehicle,
+            ..Default::default()
+        })
+        .unwrap()
+    }
+
+    /// Frames spread over the lap (straights and corners).
+    const STREET_FRAMES: [usize; 5] = [0, 140, 300, 455, 610];
+
+    #[test]
+    fn street_depth_is_exact_and_sky_has_none() {
+        let scene = street_scene(64, 48);
+        assert!(scene.street().is_some() && scene.room().is_none());
+        let k = scene.intrinsics();
+        for i in STREET_FRAMES {
+            let f = scene.render(i).unwrap();
+            let (mut sky, mut hits) = (0, 0);
+            for y in 0..f.depth.height {
+                for x in 0..f.depth.width {
+                    let z = f64::from(f.depth.data[(y * f.depth.width + x) as usize]);
+                    let uv = DVec2::new(f64::from(x), f64::from(y));
+                    let d = f.world_from_cam.rotation.act(DVec3::new(
+                        (uv.x - k.cx) / k.fx,
+                        (uv.y - k.cy) / k.fy,
+                        1.0,
+                    ));
+                    let o = f.world_from_cam.translation;
+                    let hit = scene.world().intersect(o, d);
+                    if z == 0.0 {
+                        assert!(hit.is_none(), "frame {i} ({x}, {y}): depth 0 on a surface");
+                        assert!(d.y < 0.0, "frame {i} ({x}, {y}): sky below the horizon");
+                        sky += 1;
+                        continue;
+                    }
+                    hits += 1;
+                    let t = hit.expect("a hit where depth is set").t;
+                    assert!((t - z).abs() <= 1e-6 * t, "frame {i}: depth {z} vs {t}");
+                    let p = f.world_from_cam.act(k.backproject(uv, 1.0 / z, None, None));
+                    let c = scene.clearance_m(p);
+                    assert!(c.abs() < 1e-5 * z.max(1.0), "frame {i}: {p} is {c} m off");
+                }
+            }
+            assert!(hits > sky, "frame {i}: {hits} surface and {sky} sky pixels");
+        }
+    }
+
+    #[test]
+    fn street_is_textured_on_road_and_facades() {
+        /// Gradient (grey levels per pixel) above which a pixel counts as textured.
+        const TEXTURED_GRAD: f64 = 1.0;
+        /// Minimum textured fraction of the road (within 12 m) and of the facades.
+        const MIN_FRACTION: f64 = 0.5;
+        /// Road pixels closer than this are tested (metres of depth).
+        const NEAR_ROAD_M: f64 = 12.0;
+        let scene = street_scene(160, 120);
+        let (w, h) = (160usize, 120usize);
+        for i in STREET_FRAMES {
+            let f = scene.render(i).unwrap();
+            let g: Vec<f64> = f
+                .rgb
+                .pixels()
+                .map(|p| {
+                    0.299 * f64::from(p[0]) + 0.587 * f64::from(p[1]) + 0.114 * f64::from(p[2])
+                })
+                .collect();
+            let k = scene.intrinsics();
+            let (mut road, mut road_tex, mut facade, mut facade_tex) = (0, 0, 0, 0);
+            for y in 1..h - 1 {
+                for x in 1..w - 1 {
+                    let z = f64::from(f.depth.data[y * w + x]);
+                    if z == 0.0 {
+                        continue;
+                    }
+                    let gx = 0.5 * (g[y * w + x + 1] - g[y * w + x - 1]);
+                    let gy = 0.5 * (g[(y + 1) * w + x] - g[(y - 1) * w + x]);
+                    let textured = (gx * gx + gy * gy).sqrt() > TEXTURED_GRAD;
+                    let uv = DVec2::new(x as f64, y as f64);
+                    let p = f.world_from_cam.act(k.backproject(uv, 1.0 / z, None, None));
+                    if p.y.abs() < 1e-4 {
+                        if z < NEAR_ROAD_M {
+                            road += 1;
+                            road_tex += usize::from(textured);
+                        }
+                    } else {
+                        facade += 1;
+                        facade_tex += usize::from(textured);
+                    }
+                }
+            }
+            let frac = |a: usize, n: usize| a as f64 / n.max(1) as f64;
+            assert!(
+                road > w * h / 10 && facade > w * h / 10,
+                "frame {i}: {road} {facade}"
+            );
+            assert!(
+                frac(road_tex, road) > MIN_FRACTION,
+                "frame {i}: road {:.3} textured",
+                frac(road_tex, road)
+            );
+            assert!(
+                frac(facade_tex, facade) > MIN_FRACTION,
+                "frame {i}: facades {:.3} textured",
+                frac(facade_tex, facade)
+            );
+        }
+    }
+
+    #[test]
+    fn street_stereo_pair_matches_the_baseline() {
+        let scene = street_scene(96, 72);
+        let k = scene.intrinsics();
+        let b = scene.config().baseline_m;
+        let f = scene
+            .render_with(300, RenderOptions { right: true })
+            .unwrap();
+        let rd = f.right_depth.as_ref().unwrap();
+        let (w, h) = (f.depth.width as usize, f.depth.height as usize);
+        let (mut n, mut close) = (0, 0);
+        for y in 0..h {
+            for x in 0..w {
+                let z = f64::from(f.depth.data[y * w + x]);
+                if z == 0.0 {
+                    continue;
+                }
+                let ur = x as f64 - k.fx * b / z;
+                let xr = ur.round();
+                if xr < 0.0 || (ur - xr).abs() > 0.05 {
+                    continue;
+                }
+                n += 1;
+                let zr = f64::from(rd.data[y * w + xr as usize]);
+                close += usize::from((zr - z).abs() < 1e-3 * z);
+            }
+        }
+        assert!(n > 50 && close as f64 > 0.9 * n as f64, "{close} of {n}");
+        let too_wide = SimConfig {
+            baseline_m: 1.5,
+            path: SimPath::Vehicle,
+            ..Default::default()
+        };
+        assert!(too_wide.validate().is_err());
+        let wide = SimConfig {
+            baseline_m: MAX_STREET_BASELINE_M,
+            path: SimPath::Vehicle,
+            ..Default::default()
+        };
+        wide.validate().unwrap();
+        let room_wide = SimConfig {
+            baseline_m: 0.5,
+            ..Default::default()
+        };
+        assert!(room_wide.validate().is_err());
     }
 }

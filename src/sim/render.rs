@@ -1,12 +1,13 @@
-//! Per-pixel ray casting of the room (parallel over rows with rayon).
+//! Per-pixel ray casting of the room or the street (parallel over rows with rayon).
 //!
 //! For pixel `(u, v)` (centre of the top-left pixel at (0, 0)) the camera-frame ray is
 //! `d_c = ((u − cx)/fx, (v − cy)/fy, 1)`; in the world `o = t_wc`, `d = R_wc d_c`. Because
 //! `d_c.z = 1`, the hit parameter is the z-depth along the optical axis.
 //!
 //! - Depth: the z-depth of the pixel-centre ray, metres (`f32`), 0 where nothing is hit (never
-//!   the case for a camera inside the room).
-//! - Colour: `albedo · shading` ([`super::texture`]) of the centre ray, or, with supersampling,
+//!   the case for a camera inside the room; the street's sky).
+//! - Colour: `albedo · shading` ([`super::texture`]; the street prefilters its albedo by the
+//!   pixel footprint, [`super::street`]) of the centre ray, or, with supersampling,
 //!   the mean of the 2x2 rays at offsets `(±¼, ±¼)` px; then `round(255 c)` clamped to u8.
 //!
 //! - Rolling shutter: with one pose per row, row `v` is cast from its own pose (the sim's
@@ -15,7 +16,7 @@
 //! Each pixel is computed independently in f64 from the pose, so images are bit-identical
 //! across runs and thread counts.
 
-use super::scene::Room;
+use super::scene::World;
 use super::texture::shading;
 use crate::geometry::{Intrinsics, Se3};
 use glam::{DMat3, DVec3};
@@ -32,7 +33,7 @@ const U8_SCALE: f64 = 255.0;
 
 /// Everything needed to cast the rays of one view.
 struct View<'a> {
-    room: &'a Room,
+    world: &'a World,
     light: DVec3,
     intrinsics: Intrinsics,
     rotation: DMat3,
@@ -51,20 +52,25 @@ impl View<'_> {
     #[inline]
     fn cast(&self, u: f64, v: f64) -> (DVec3, f64) {
         let d = self.dir(u, v);
-        match self.room.intersect(self.origin, d) {
-            Some(hit) => {
-                let p = self.origin + d * hit.t;
-                let albedo = self.room.materials[hit.material].albedo(p);
-                (albedo * shading(hit.normal, self.light), hit.t)
+        match self.world {
+            World::Room(room) => match room.intersect(self.origin, d) {
+                Some(hit) => {
+                    let p = self.origin + d * hit.t;
+                    let albedo = room.materials[hit.material].albedo(p);
+                    (albedo * shading(hit.normal, self.light), hit.t)
+                }
+                None => (DVec3::ZERO, 0.0),
+            },
+            World::Street(street) => {
+                street.cast(self.origin, d, self.light, 1.0 / self.intrinsics.fx)
             }
-            None => (DVec3::ZERO, 0.0),
         }
     }
 
     /// z-depth only, for the centre ray when supersampling.
     #[inline]
     fn depth(&self, u: f64, v: f64) -> f64 {
-        self.room
+        self.world
             .intersect(self.origin, self.dir(u, v))
             .map_or(0.0, |h| h.t)
     }
@@ -79,7 +85,7 @@ fn to_u8(c: f64) -> u8 {
 /// Renders one view: RGB and z-depth. `world_from_cam_rows` holds one pose for a global
 /// shutter, or one per row (top to bottom) for a rolling shutter; it must not be empty.
 pub fn render_view(
-    room: &Room,
+    world: &World,
     light: DVec3,
     intrinsics: Intrinsics,
     world_from_cam_rows: &[Se3],
@@ -88,7 +94,7 @@ pub fn render_view(
     supersample: bool,
 ) -> (RgbImage, DepthMap) {
     let view_of = |pose: &Se3| View {
-        room,
+        world,
         light,
         intrinsics,
         rotation: pose.rotation.matrix(),

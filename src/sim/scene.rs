@@ -147,7 +147,7 @@ impl Object {
     /// False when the line `o + t d` certainly misses the bounding sphere
     /// (`inv_dd = 1 / |d|²`): squared distance of the centre to the line above `r²`.
     #[inline]
-    fn may_hit(&self, o: DVec3, d: DVec3, inv_dd: f64) -> bool {
+    pub(crate) fn may_hit(&self, o: DVec3, d: DVec3, inv_dd: f64) -> bool {
         let oc = self.bound_centre - o;
         let tca = oc.dot(d);
         oc.length_squared() - tca * tca * inv_dd <= self.bound_radius_sq
@@ -492,6 +492,34 @@ impl Room {
             .iter()
             .map(|o| o.shape.signed_distance(p))
             .fold(walls, f64::min)
+    }
+}
+
+/// The geometry and materials a [`super::SimScene`] renders: the room (the handheld, orbit and
+/// static paths) or the street (the vehicle path).
+#[derive(Clone, Debug, PartialEq)]
+pub enum World {
+    /// The textured room seen from inside.
+    Room(Room),
+    /// The street loop ([`super::street`]).
+    Street(Box<super::street::Street>),
+}
+
+impl World {
+    /// Nearest hit of the ray `o + t d`; `None` where nothing is hit (the street's sky).
+    pub fn intersect(&self, o: DVec3, d: DVec3) -> Option<Hit> {
+        match self {
+            World::Room(room) => room.intersect(o, d),
+            World::Street(street) => street.intersect(o, d),
+        }
+    }
+
+    /// Signed clearance of `p`: distance to the nearest surface, positive in free space.
+    pub fn clearance_m(&self, p: DVec3) -> f64 {
+        match self {
+            World::Room(room) => room.clearance_m(p),
+            World::Street(street) => street.clearance_m(p),
+        }
     }
 }
 
