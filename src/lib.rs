@@ -19,6 +19,7 @@ pub mod app;
 pub mod ba;
 pub mod config;
 pub mod corr;
+pub mod ekf;
 pub mod error;
 pub mod eval;
 pub mod features;
