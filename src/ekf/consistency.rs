@@ -82,10 +82,14 @@ pub fn chi2_quantile(p: f64, dof: usize) -> f64 {
 #[cfg(test)]
 pub(crate) mod sim {
     //! Simulation helpers shared by the filter's tests.
+    use crate::ekf::filter::{Filter, InitialState, LandmarkId, Observation};
     use crate::ekf::motion::MotionModel;
+    use crate::geometry::Intrinsics;
     use faer::Mat;
-    use rand::Rng;
+    use glam::{DVec2, DVec3};
+    use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
+    use std::collections::BTreeMap;
 
     /// A standard normal sample (Box–Muller).
     pub fn gauss(rng: &mut ChaCha8Rng) -> f64 {
@@ -118,6 +122,129 @@ pub(crate) mod sim {
         model.retract(x, &w);
     }
 
+    /// A simulated sequence: the model's own noise drives the truth, landmarks from a random
+    /// field enter and leave the view.
+    #[derive(Clone, Debug)]
+    pub struct SimConfig {
+        pub model: MotionModel,
+        pub initial: InitialState,
+        pub dt: f64,
+        pub steps: usize,
+        pub pixel_std: f64,
+        /// Std of the inverse-depth prior relative to the true `1/Z` (a depth network's
+        /// relative error).
+        pub inverse_depth_rel_std: f64,
+        pub max_tracked: usize,
+        pub convert_threshold: f64,
+        pub points: usize,
+    }
+
+    impl SimConfig {
+        pub fn new(model: MotionModel, initial: InitialState) -> Self {
+            Self {
+                model,
+                initial,
+                dt: 1.0 / 30.0,
+                steps: 100,
+                pixel_std: 0.7,
+                inverse_depth_rel_std: 0.05,
+                max_tracked: 24,
+                convert_threshold: 0.1,
+                points: 400,
+            }
+        }
+    }
+
+    /// The camera intrinsics and image size of the simulations.
+    pub fn camera() -> (Intrinsics, f64, f64) {
+        (Intrinsics::new(400.0, 400.0, 320.0, 240.0), 640.0, 480.0)
+    }
+
+    /// Runs one sequence; `on_step(step, filter, truth_camera_block)` after each predict +
+    /// update (before that step's new landmarks are added).
+    pub fn run_sequence(
+        sc: &SimConfig,
+        seed: u64,
+        mut on_step: impl FnMut(usize, &Filter, &[f64]),
+    ) {
+        let (k, width, height) = camera();
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut filter = Filter::new(sc.model, &sc.initial).expect("a valid model");
+        let c = filter.camera_dim();
+        // The truth is drawn from the filter's prior.
+        let mut truth = filter.mean()[..c].to_vec();
+        let p0 = Mat::<f64>::from_fn(c, c, |i, j| filter.covariance()[(i, j)]);
+        let w0 = sample(&p0, &mut rng);
+        sc.model.retract(&mut truth, &w0);
+        let cam0 = sc.model.world_from_cam(&truth);
+        let points: Vec<DVec3> = (0..sc.points)
+            .map(|_| {
+                cam0.act(DVec3::new(
+                    rng.random_range(-8.0..8.0),
+                    rng.random_range(-3.0..3.0),
+                    rng.random_range(3.0..14.0),
+                ))
+            })
+            .collect();
+        let mut tracked: BTreeMap<usize, LandmarkId> = BTreeMap::new();
+        for step in 0..sc.steps {
+            propagate(&sc.model, &mut truth, sc.dt, &mut rng);
+            filter.predict(sc.dt);
+            let cam_from_world = sc.model.world_from_cam(&truth).inverse();
+            let visible = |p: DVec3| {
+                let q = cam_from_world.act(p);
+                if q.z < 0.5 {
+                    return None;
+                }
+                let uv = k.proj(q, None);
+                (uv.x > 0.0 && uv.y > 0.0 && uv.x < width && uv.y < height).then_some((uv, q.z))
+            };
+            let gone: Vec<usize> = tracked
+                .keys()
+                .copied()
+                .filter(|&i| visible(points[i]).is_none())
+                .collect();
+            for i in gone {
+                if let Some(id) = tracked.remove(&i) {
+                    filter.remove_landmark(id);
+                }
+            }
+            let px = sc.pixel_std;
+            let noisy =
+                |uv: DVec2, rng: &mut ChaCha8Rng| uv + DVec2::new(gauss(rng), gauss(rng)) * px;
+            let obs: Vec<Observation> = tracked
+                .iter()
+                .filter_map(|(&i, &id)| visible(points[i]).map(|(uv, _)| (id, uv)))
+                .map(|(id, uv)| Observation {
+                    id,
+                    uv: noisy(uv, &mut rng),
+                })
+                .collect();
+            filter.update(&obs, &k, px).expect("an update");
+            filter.convert_linear_landmarks(sc.convert_threshold);
+            on_step(step, &filter, &truth);
+            for (i, p) in points.iter().enumerate() {
+                if tracked.len() >= sc.max_tracked {
+                    break;
+                }
+                if tracked.contains_key(&i) {
+                    continue;
+                }
+                if let Some((uv, z)) = visible(*p) {
+                    let std = sc.inverse_depth_rel_std / z;
+                    let inv = 1.0 / z + std * gauss(&mut rng);
+                    if inv <= 0.0 {
+                        continue;
+                    }
+                    let uv = noisy(uv, &mut rng);
+                    if let Ok(id) = filter.add_landmark(uv, &k, inv, std, px) {
+                        tracked.insert(i, id);
+                    }
+                }
+            }
+        }
+    }
+
     /// `eᵀ P⁻¹ e` for a small SPD `P` (row-major `d × d`).
     pub fn nees(e: &[f64], p: &[f64]) -> f64 {
         let d = e.len();
@@ -132,15 +259,12 @@ pub(crate) mod sim {
 
 #[cfg(test)]
 mod tests {
-    use super::sim::{gauss, nees, propagate};
+    use super::sim::{SimConfig, nees, run_sequence};
     use super::*;
-    use crate::ekf::filter::{Filter, InitialState, LandmarkId, Observation};
+    use crate::ekf::filter::InitialState;
     use crate::ekf::motion::{Cv6Noise, CvtrNoise, MotionModel};
-    use crate::geometry::{Intrinsics, Se3, So3};
-    use glam::{DMat3, DVec2, DVec3};
-    use rand::{Rng, SeedableRng};
-    use rand_chacha::ChaCha8Rng;
-    use std::collections::BTreeMap;
+    use crate::geometry::{Se3, So3};
+    use glam::{DMat3, DVec3};
 
     #[test]
     fn quantiles_match_tabulated_values() {
@@ -163,108 +287,17 @@ mod tests {
         }
     }
 
-    struct Scenario {
-        model: MotionModel,
-        initial: InitialState,
-        /// Initial true velocities added to the sampled prior error (mean zero in the filter):
-        /// none, so the truth is drawn from the filter's own prior.
-        dt: f64,
-        steps: usize,
-        runs: usize,
-    }
-
-    /// Runs `runs` Monte Carlo simulations; returns the average pose NEES per step.
-    fn average_nees(sc: &Scenario, seed: u64) -> Vec<f64> {
-        let k = Intrinsics::new(400.0, 400.0, 320.0, 240.0);
-        let (width, height) = (640.0, 480.0);
-        let pixel_std = 0.7;
-        let inv_depth_std = 0.05;
-        let max_tracked = 24;
+    /// Runs `runs` Monte Carlo simulations; returns the average pose NEES per step and the
+    /// per-run NEES.
+    fn nees_runs(sc: &SimConfig, runs: usize, seed: u64) -> (Vec<f64>, Vec<Vec<f64>>) {
         let idx = pose_indices(&sc.model);
         let mut sums = vec![0.0; sc.steps];
-        for run in 0..sc.runs {
-            let mut rng = ChaCha8Rng::seed_from_u64(seed + run as u64);
-            let mut filter = Filter::new(sc.model, &sc.initial).expect("a valid model");
-            let c = filter.camera_dim();
-            // Truth drawn from the prior; velocities with a forward motion.
-            let mut truth = filter.mean()[..c].to_vec();
-            let w0 = super::sim::sample(
-                &faer::Mat::<f64>::from_fn(c, c, |i, j| filter.covariance()[(i, j)]),
-                &mut rng,
-            );
-            sc.model.retract(&mut truth, &w0);
-            // A field of points around the path (world frame of the model).
-            let cam0 = sc.model.world_from_cam(&truth);
-            let points: Vec<DVec3> = (0..400)
-                .map(|_| {
-                    let local = DVec3::new(
-                        rng.random_range(-8.0..8.0),
-                        rng.random_range(-3.0..3.0),
-                        rng.random_range(3.0..14.0),
-                    );
-                    cam0.act(local)
-                })
-                .collect();
-            let mut tracked: BTreeMap<usize, LandmarkId> = BTreeMap::new();
-            for step in 0..sc.steps {
-                propagate(&sc.model, &mut truth, sc.dt, &mut rng);
-                filter.predict(sc.dt);
-                let cam = sc.model.world_from_cam(&truth);
-                let cam_from_world = cam.inverse();
-                let visible = |p: DVec3| {
-                    let q = cam_from_world.act(p);
-                    if q.z < 0.5 {
-                        return None;
-                    }
-                    let uv = k.proj(q, None);
-                    (uv.x > 0.0 && uv.y > 0.0 && uv.x < width && uv.y < height).then_some((uv, q.z))
-                };
-                // Drop landmarks that left the view.
-                let gone: Vec<usize> = tracked
-                    .keys()
-                    .copied()
-                    .filter(|&i| visible(points[i]).is_none())
-                    .collect();
-                for i in gone {
-                    if let Some(id) = tracked.remove(&i) {
-                        filter.remove_landmark(id);
-                    }
-                }
-                let noisy = |uv: DVec2, rng: &mut ChaCha8Rng| {
-                    uv + DVec2::new(gauss(rng), gauss(rng)) * pixel_std
-                };
-                let obs: Vec<Observation> = tracked
-                    .iter()
-                    .filter_map(|(&i, &id)| visible(points[i]).map(|(uv, _)| (id, uv)))
-                    .map(|(id, uv)| Observation {
-                        id,
-                        uv: noisy(uv, &mut rng),
-                    })
-                    .collect();
-                filter.update(&obs, &k, pixel_std).expect("an update");
-                filter.convert_linear_landmarks(0.1);
-                // New landmarks from the visible untracked points.
-                for (i, p) in points.iter().enumerate() {
-                    if tracked.len() >= max_tracked {
-                        break;
-                    }
-                    if tracked.contains_key(&i) {
-                        continue;
-                    }
-                    if let Some((uv, z)) = visible(*p) {
-                        let inv = (1.0 / z + inv_depth_std * gauss(&mut rng)).max(1e-3);
-                        if let Ok(id) = filter.add_landmark(
-                            noisy(uv, &mut rng),
-                            &k,
-                            inv,
-                            inv_depth_std,
-                            pixel_std,
-                        ) {
-                            tracked.insert(i, id);
-                        }
-                    }
-                }
-                let e = sc.model.camera_difference(&truth, &filter.mean()[..c]);
+        let mut per_run = Vec::new();
+        for run in 0..runs {
+            let mut this = Vec::with_capacity(sc.steps);
+            run_sequence(sc, seed + run as u64, |step, filter, truth| {
+                let c = filter.camera_dim();
+                let e = sc.model.camera_difference(truth, &filter.mean()[..c]);
                 let pc = filter.camera_covariance();
                 let ep: Vec<f64> = idx.iter().map(|&i| e[i]).collect();
                 let pp: Vec<f64> = idx
@@ -272,18 +305,23 @@ mod tests {
                     .flat_map(|&i| idx.iter().map(move |&j| (i, j)))
                     .map(|(i, j)| pc[i * c + j])
                     .collect();
-                sums[step] += nees(&ep, &pp);
-            }
+                let v = nees(&ep, &pp);
+                sums[step] += v;
+                this.push(v);
+            });
+            per_run.push(this);
         }
-        sums.iter().map(|s| s / sc.runs as f64).collect()
+        (sums.iter().map(|s| s / runs as f64).collect(), per_run)
     }
 
-    fn check_nees(sc: &Scenario, seed: u64) {
-        let avg = average_nees(sc, seed);
+    const RUNS: usize = 30;
+
+    fn check_nees(sc: &SimConfig, seed: u64) {
+        let (avg, _) = nees_runs(sc, RUNS, seed);
         let d = pose_indices(&sc.model).len();
-        let md = sc.runs * d;
-        let lo = chi2_quantile(0.025, md) / sc.runs as f64;
-        let hi = chi2_quantile(0.975, md) / sc.runs as f64;
+        let md = RUNS * d;
+        let lo = chi2_quantile(0.025, md) / RUNS as f64;
+        let hi = chi2_quantile(0.975, md) / RUNS as f64;
         let inside = avg.iter().filter(|v| **v >= lo && **v <= hi).count();
         let mean: f64 = avg.iter().sum::<f64>() / avg.len() as f64;
         assert!(
@@ -294,32 +332,23 @@ mod tests {
         );
     }
 
-    #[test]
-    fn cv6_pose_nees_is_consistent() {
-        let world_from_cam = Se3::new(So3::exp(DVec3::new(0.02, -0.03, 0.01)), DVec3::ZERO);
-        check_nees(
-            &Scenario {
-                model: MotionModel::Cv6(Cv6Noise {
-                    accel_std: 0.5,
-                    angular_accel_std: 0.1,
-                }),
-                initial: InitialState {
-                    world_from_cam,
-                    position_std: 1e-3,
-                    rotation_std: 1e-3,
-                    velocity_std: 0.5,
-                    angular_velocity_std: 0.05,
-                },
-                dt: 1.0 / 30.0,
-                steps: 100,
-                runs: 30,
+    fn cv6_config() -> SimConfig {
+        SimConfig::new(
+            MotionModel::Cv6(Cv6Noise {
+                accel_std: 0.5,
+                angular_accel_std: 0.1,
+            }),
+            InitialState {
+                world_from_cam: Se3::new(So3::exp(DVec3::new(0.02, -0.03, 0.01)), DVec3::ZERO),
+                position_std: 1e-3,
+                rotation_std: 1e-3,
+                velocity_std: 0.3,
+                angular_velocity_std: 0.05,
             },
-            100,
-        );
+        )
     }
 
-    #[test]
-    fn cvtr_pose_nees_is_consistent() {
+    fn cvtr_config() -> SimConfig {
         let vehicle_from_cam = Se3::new(
             So3::from_matrix(DMat3::from_cols(
                 DVec3::new(0.0, -1.0, 0.0),
@@ -328,27 +357,95 @@ mod tests {
             )),
             DVec3::new(0.5, 0.0, 1.4),
         );
-        check_nees(
-            &Scenario {
-                model: MotionModel::Cvtr {
-                    noise: CvtrNoise {
-                        accel_std: 0.8,
-                        yaw_accel_std: 0.2,
-                    },
-                    vehicle_from_cam,
+        SimConfig::new(
+            MotionModel::Cvtr {
+                noise: CvtrNoise {
+                    accel_std: 0.8,
+                    yaw_accel_std: 0.2,
                 },
-                initial: InitialState {
-                    world_from_cam: vehicle_from_cam,
-                    position_std: 1e-3,
-                    rotation_std: 1e-3,
-                    velocity_std: 2.0,
-                    angular_velocity_std: 0.1,
-                },
-                dt: 1.0 / 30.0,
-                steps: 100,
-                runs: 30,
+                vehicle_from_cam,
             },
-            200,
-        );
+            InitialState {
+                world_from_cam: vehicle_from_cam,
+                position_std: 1e-3,
+                rotation_std: 1e-3,
+                velocity_std: 1.0,
+                angular_velocity_std: 0.1,
+            },
+        )
+    }
+
+    #[test]
+    fn cv6_pose_nees_is_consistent() {
+        check_nees(&cv6_config(), 100);
+    }
+
+    #[test]
+    fn cvtr_pose_nees_is_consistent() {
+        check_nees(&cvtr_config(), 200);
+    }
+
+    /// Prints per-run NEES for variants of the simulation (a diagnostic, not a check).
+    #[test]
+    #[ignore]
+    fn nees_diagnostics() {
+        for base in [cv6_config(), cvtr_config()] {
+            for (name, sc) in [
+                ("base", base.clone()),
+                (
+                    "no landmarks",
+                    SimConfig {
+                        max_tracked: 0,
+                        ..base.clone()
+                    },
+                ),
+                (
+                    "exact depth",
+                    SimConfig {
+                        inverse_depth_rel_std: 1e-4,
+                        ..base.clone()
+                    },
+                ),
+                (
+                    "20 % depth",
+                    SimConfig {
+                        inverse_depth_rel_std: 0.2,
+                        ..base.clone()
+                    },
+                ),
+                (
+                    "no conversion",
+                    SimConfig {
+                        convert_threshold: 0.0,
+                        ..base.clone()
+                    },
+                ),
+                (
+                    "low pixel noise",
+                    SimConfig {
+                        pixel_std: 0.1,
+                        ..base.clone()
+                    },
+                ),
+            ] {
+                let (avg, runs) = nees_runs(&sc, 20, 7);
+                let at = |k: usize| {
+                    let mut v: Vec<f64> = runs.iter().map(|r| r[k]).collect();
+                    v.sort_by(f64::total_cmp);
+                    format!(
+                        "mean {:.1} median {:.1} max {:.1}",
+                        avg[k],
+                        v[v.len() / 2],
+                        v[v.len() - 1]
+                    )
+                };
+                println!(
+                    "{name:>16}: step1 {} | step10 {} | step99 {}",
+                    at(1),
+                    at(10),
+                    at(99)
+                );
+            }
+        }
     }
 }

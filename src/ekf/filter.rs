@@ -16,11 +16,13 @@
 //! K = P Hᵀ S⁻¹                 (from S Kᵀ = H P)
 //! δx = K (z − h(x̂)),           x ← x̂ ⊞ δx  (left retraction of the rotation)
 //! P ← (I − K H) P (I − K H)ᵀ + K R Kᵀ
-//!   = P − K (H P) − (P Hᵀ) Kᵀ + K (H P Hᵀ + R) Kᵀ = P − K H P − (K H P)ᵀ + K S Kᵀ
+//!   = P − K (H P) − (P Hᵀ) Kᵀ + K (H P Hᵀ + R) Kᵀ
+//!   = P − (P Hᵀ) Kᵀ + K (S Kᵀ − H P)
 //! ```
-//! The Joseph form is evaluated in this expanded form, which is exact (multiply it out) and
-//! costs three `O(n² m)` / `O(n m²)` products instead of the `O(n³)` of forming `I − K H`;
-//! the result is symmetrised `(P + Pᵀ)/2`. The report carries the normalised innovation
+//! The Joseph form is evaluated in this expanded form, which is exact for any gain (multiply
+//! it out; `S Kᵀ − H P` is the residual of the solve, zero only for the exact optimal gain, so
+//! nothing is dropped) and costs two `O(n² m)` products and one `O(n m²)` instead of the
+//! `O(n³)` of forming `I − K H`; the result is symmetrised `(P + Pᵀ)/2`. The report carries the normalised innovation
 //! squared `NIS = νᵀ S⁻¹ ν` with `m` degrees of freedom.
 //!
 //! ## Landmark initialisation (Civera 2008 §IV)
@@ -831,24 +833,17 @@ impl Filter {
         {
             return Err(EkfError::NonFinite);
         }
-        // P ← P − K (H P) − (P Hᵀ) Kᵀ + (K S) Kᵀ.
-        let mut ks = Mat::<f64>::zeros(n, m);
+        // P ← P − (P Hᵀ) Kᵀ + K (S Kᵀ − H P)  (the Joseph form, module docs).
+        let mut residual = Mat::<f64>::zeros(m, n);
         matmul(
-            ks.as_mut(),
+            residual.as_mut(),
             Accum::Replace,
-            kt.transpose(),
             s.as_ref(),
+            kt.as_ref(),
             1.0,
             Par::Seq,
         );
-        matmul(
-            self.cov.as_mut(),
-            Accum::Add,
-            kt.transpose(),
-            hp.as_ref(),
-            -1.0,
-            Par::Seq,
-        );
+        residual -= &hp;
         matmul(
             self.cov.as_mut(),
             Accum::Add,
@@ -860,8 +855,8 @@ impl Filter {
         matmul(
             self.cov.as_mut(),
             Accum::Add,
-            ks.as_ref(),
-            kt.as_ref(),
+            kt.transpose(),
+            residual.as_ref(),
             1.0,
             Par::Seq,
         );
@@ -1307,6 +1302,251 @@ mod tests {
                     );
                 }
             }
+        }
+    }
+
+    #[test]
+    fn covariance_stays_symmetric_and_positive_definite_over_a_long_sequence() {
+        use crate::ekf::consistency::sim::{SimConfig, run_sequence};
+        for model in [cv6_model(), cvtr_model()] {
+            let start = match model {
+                MotionModel::Cvtr {
+                    vehicle_from_cam, ..
+                } => vehicle_from_cam,
+                MotionModel::Cv6(_) => Se3::IDENTITY,
+            };
+            let sc = SimConfig {
+                steps: 400,
+                points: 1500,
+                max_tracked: 30,
+                ..SimConfig::new(
+                    model,
+                    InitialState {
+                        world_from_cam: start,
+                        position_std: 1e-3,
+                        rotation_std: 1e-3,
+                        velocity_std: 0.5,
+                        angular_velocity_std: 0.05,
+                    },
+                )
+            };
+            // Checked after each predict + update (before new landmarks join: a landmark's
+            // anchor starts as an exact copy of the camera centre, so P is only
+            // semi-definite at that instant, by construction of the parameterisation).
+            let mut seen = std::collections::BTreeSet::new();
+            let mut removed_some = false;
+            let mut last_ids: Vec<LandmarkId> = Vec::new();
+            run_sequence(&sc, 42, |step, f, _| {
+                let p = f.covariance();
+                assert!(asymmetry(p) == 0.0, "step {step}: not symmetric");
+                assert!(p.llt(Side::Lower).is_ok(), "step {step}: Cholesky failed");
+                if step % 20 == 0 {
+                    let e = min_eigenvalue(p);
+                    assert!(e > 0.0, "step {step}: min eigenvalue {e}");
+                }
+                let ids = f.landmark_ids();
+                removed_some |= last_ids.iter().any(|id| !ids.contains(id));
+                seen.extend(ids.iter().copied());
+                last_ids = ids;
+            });
+            assert!(
+                removed_some && seen.len() > 2 * sc.max_tracked,
+                "{model:?}: {}",
+                seen.len()
+            );
+        }
+    }
+
+    #[test]
+    fn removal_conversion_and_world_transforms_keep_predictions() {
+        let k = intrinsics();
+        for model in [cv6_model(), cvtr_model()] {
+            let mut f = busy_filter(model, 9, 4);
+            let ids = f.landmark_ids();
+            let before: Vec<Option<Prediction>> = ids
+                .iter()
+                .map(|&id| f.predict_observation(id, &k, 1.0))
+                .collect();
+            // Removing one landmark deletes its rows; the others keep their marginals.
+            let gone = ids[4];
+            let (off, kind) = f.landmark_block(ids[5]).expect("known");
+            let block = |f: &Filter, off: usize, d: usize| {
+                (0..d * d)
+                    .map(|q| f.covariance()[(off + q / d, off + q % d)])
+                    .collect::<Vec<_>>()
+            };
+            let b5 = block(&f, off, kind.dim());
+            assert!(f.remove_landmark(gone) && !f.remove_landmark(gone));
+            assert_eq!(f.num_landmarks(), 8);
+            assert_eq!(f.dim(), f.camera_dim() + 6 * 8);
+            let (off2, _) = f.landmark_block(ids[5]).expect("known");
+            assert_eq!(off2, off - 6);
+            assert_eq!(block(&f, off2, 6), b5);
+            // Conversion keeps the point and its predicted pixel; the covariance maps exactly.
+            let target = ids[2];
+            let world = f.landmark_world(target).expect("finite");
+            let converted = f.convert_linear_landmarks(1e9);
+            assert!(converted >= 1);
+            assert_eq!(f.landmark_is_inverse_depth(target), Some(false));
+            assert!((f.landmark_world(target).expect("finite") - world).length() < 1e-12);
+            for (&id, b) in ids.iter().zip(&before) {
+                if id == gone {
+                    continue;
+                }
+                let now = f.predict_observation(id, &k, 1.0);
+                let (Some(b), Some(now)) = (b, now) else {
+                    assert_eq!(b.is_some(), now.is_some());
+                    continue;
+                };
+                assert!((b.uv - now.uv).length() < 1e-9);
+                for r in 0..2 {
+                    for c in 0..2 {
+                        let d = (b.innovation_cov[r][c] - now.innovation_cov[r][c]).abs();
+                        assert!(d < 1e-8 * (1.0 + b.innovation_cov[r][r]), "{id:?}");
+                    }
+                }
+            }
+            // A world transform changes nothing observable.
+            let new_from_old = match model {
+                MotionModel::Cv6(_) => Se3::new(
+                    So3::exp(DVec3::new(0.4, -2.0, 1.0)),
+                    DVec3::new(3.0, -1.0, 2.0),
+                ),
+                MotionModel::Cvtr { .. } => Se3::new(
+                    So3::exp(DVec3::new(0.0, 0.0, 2.5)),
+                    DVec3::new(3.0, -1.0, 0.0),
+                ),
+            };
+            let g_before: Vec<_> = f
+                .landmark_ids()
+                .iter()
+                .map(|&id| f.predict_observation(id, &k, 1.0))
+                .collect();
+            let cam_before = f.world_from_cam();
+            let mut g = f.clone();
+            g.transform_world(&new_from_old).expect("a valid transform");
+            let cam_after = g.world_from_cam();
+            assert!(
+                ((new_from_old * cam_before).translation - cam_after.translation).length() < 1e-9
+            );
+            for (&id, b) in f.landmark_ids().iter().zip(&g_before) {
+                let a = g.predict_observation(id, &k, 1.0);
+                let (Some(a), Some(b)) = (a, b) else {
+                    continue;
+                };
+                assert!((a.uv - b.uv).length() < 1e-8);
+                for r in 0..2 {
+                    for c in 0..2 {
+                        let d = (a.innovation_cov[r][c] - b.innovation_cov[r][c]).abs();
+                        assert!(d < 1e-7 * (1.0 + b.innovation_cov[r][r]), "{id:?} {d}");
+                    }
+                }
+            }
+            if let MotionModel::Cvtr { .. } = model {
+                let tilted = Se3::new(So3::exp(DVec3::new(0.1, 0.0, 0.0)), DVec3::ZERO);
+                assert_eq!(g.transform_world(&tilted), Err(EkfError::NotPlanar));
+            }
+        }
+    }
+
+    #[test]
+    fn bad_input_is_an_error_not_a_panic() {
+        let k = intrinsics();
+        let mut f = busy_filter(cv6_model(), 2, 5);
+        let id = f.landmark_ids()[0];
+        let nan = f64::NAN;
+        assert!(
+            f.add_landmark(DVec2::new(nan, 1.0), &k, 0.1, 0.1, 1.0)
+                .is_err()
+        );
+        assert!(f.add_landmark(DVec2::ONE, &k, -0.1, 0.1, 1.0).is_err());
+        assert!(
+            f.add_landmark(
+                DVec2::ONE,
+                &Intrinsics::new(0.0, 1.0, 0.0, 0.0),
+                0.1,
+                0.1,
+                1.0
+            )
+            .is_err()
+        );
+        let obs = [Observation { id, uv: DVec2::ONE }];
+        assert!(f.update(&obs, &k, 0.0).is_err());
+        assert_eq!(
+            f.update(
+                &[Observation {
+                    id: LandmarkId(999),
+                    uv: DVec2::ONE
+                }],
+                &k,
+                1.0
+            ),
+            Err(EkfError::UnknownLandmark(999))
+        );
+        assert!(f.try_predict(-1.0).is_err());
+        let before = f.mean().to_vec();
+        f.predict(nan);
+        assert_eq!(f.mean(), &before[..]);
+        assert!(f.predict_observation(LandmarkId(999), &k, 1.0).is_none());
+        assert_eq!(f.update(&[], &k, 1.0).map(|r| r.used), Ok(0));
+        let bad = MotionModel::Cv6(Cv6Noise {
+            accel_std: -1.0,
+            angular_accel_std: 0.1,
+        });
+        assert!(
+            Filter::new(
+                bad,
+                &InitialState {
+                    world_from_cam: Se3::IDENTITY,
+                    position_std: 0.0,
+                    rotation_std: 0.0,
+                    velocity_std: 0.0,
+                    angular_velocity_std: 0.0
+                }
+            )
+            .is_err()
+        );
+    }
+
+    /// The cost of one stacked update with k = 40 observations (run with `--ignored
+    /// --nocapture`).
+    #[test]
+    #[ignore]
+    fn update_timing() {
+        let k = intrinsics();
+        for n_lm in [50usize, 100] {
+            let f0 = busy_filter(cv6_model(), n_lm, 6);
+            let ids = f0.landmark_ids();
+            let obs: Vec<Observation> = ids
+                .iter()
+                .filter_map(|&id| {
+                    f0.predict_observation(id, &k, 1.0).map(|p| Observation {
+                        id,
+                        uv: p.uv + DVec2::new(0.5, -0.3),
+                    })
+                })
+                .take(40)
+                .collect();
+            let reps = 50;
+            let mut filters: Vec<Filter> = (0..reps).map(|_| f0.clone()).collect();
+            let t = std::time::Instant::now();
+            for f in &mut filters {
+                f.update(&obs, &k, 1.0).expect("an update");
+            }
+            let per = t.elapsed().as_secs_f64() / reps as f64;
+            let mut g = f0.clone();
+            let t = std::time::Instant::now();
+            for _ in 0..reps {
+                g.predict(0.033);
+            }
+            let per_predict = t.elapsed().as_secs_f64() / reps as f64;
+            println!(
+                "{n_lm} landmarks (n = {}), k = {}: update {:.3} ms, predict {:.3} ms",
+                f0.dim(),
+                obs.len(),
+                per * 1e3,
+                per_predict * 1e3
+            );
         }
     }
 }

@@ -178,3 +178,107 @@ pub fn one_point_ransac_update(
     report.rescued = rescued.iter().map(|o| o.id).collect();
     Ok(report)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ekf::consistency::sim::gauss;
+    use crate::ekf::filter::InitialState;
+    use crate::ekf::motion::{Cv6Noise, MotionModel};
+    use crate::geometry::{Se3, So3};
+    use glam::{DVec2, DVec3};
+
+    #[test]
+    fn one_point_ransac_rejects_gross_outliers() {
+        let k = Intrinsics::new(400.0, 400.0, 320.0, 240.0);
+        let px = 0.5;
+        let mut rng = ChaCha8Rng::seed_from_u64(17);
+        let mut f = Filter::new(
+            MotionModel::Cv6(Cv6Noise {
+                accel_std: 1.0,
+                angular_accel_std: 0.5,
+            }),
+            &InitialState {
+                world_from_cam: Se3::IDENTITY,
+                position_std: 1e-3,
+                rotation_std: 1e-3,
+                velocity_std: 0.2,
+                angular_velocity_std: 0.2,
+            },
+        )
+        .expect("valid");
+        // Points with well-known depths (as after some tracking).
+        let mut points = Vec::new();
+        for _ in 0..40 {
+            let p = DVec3::new(
+                rng.random_range(-3.0..3.0),
+                rng.random_range(-2.0..2.0),
+                rng.random_range(3.0..8.0),
+            );
+            let uv = k.proj(p, None);
+            let id = f
+                .add_landmark(uv, &k, 1.0 / p.z, 0.002, px)
+                .expect("a landmark");
+            points.push((id, p));
+        }
+        // The camera moves and turns; the filter only predicts.
+        let truth = Se3::new(
+            So3::exp(DVec3::new(0.0, 0.01, 0.004)),
+            DVec3::new(0.01, 0.0, 0.03),
+        );
+        f.predict(1.0 / 15.0);
+        let cam_from_world = truth.inverse();
+        let mut outliers = Vec::new();
+        let candidates: Vec<Observation> = points
+            .iter()
+            .enumerate()
+            .map(|(i, &(id, p))| {
+                let mut uv = k.proj(cam_from_world.act(p), None)
+                    + DVec2::new(gauss(&mut rng), gauss(&mut rng)) * px;
+                if i % 10 < 3 {
+                    let a = rng.random_range(0.0..std::f64::consts::TAU);
+                    uv += DVec2::new(a.cos(), a.sin()) * rng.random_range(15.0..60.0);
+                    outliers.push(id);
+                }
+                Observation { id, uv }
+            })
+            .collect();
+        let report =
+            one_point_ransac_update(&mut f, &candidates, &k, px, &OnePointRansac::default())
+                .expect("ransac");
+        for id in &outliers {
+            assert!(report.rejected.contains(id), "outlier {id:?} accepted");
+        }
+        let accepted = report.low_innovation.len() + report.rescued.len();
+        assert!(accepted >= 26, "{report:?}");
+        assert!(report.hypotheses_tried < 100);
+        let est = f.world_from_cam();
+        assert!(
+            (est.translation - truth.translation).length() < 0.01,
+            "{est:?}"
+        );
+        assert!((est.rotation * truth.rotation.inverse()).angle() < 1e-3);
+        // Deterministic for a seed.
+        let again = {
+            let mut g = Filter::new(
+                *f.model(),
+                &InitialState {
+                    world_from_cam: Se3::IDENTITY,
+                    position_std: 1e-3,
+                    rotation_std: 1e-3,
+                    velocity_std: 0.2,
+                    angular_velocity_std: 0.2,
+                },
+            )
+            .expect("valid");
+            for &(_, p) in &points {
+                g.add_landmark(k.proj(p, None), &k, 1.0 / p.z, 0.002, px)
+                    .expect("a landmark");
+            }
+            g.predict(1.0 / 15.0);
+            one_point_ransac_update(&mut g, &candidates, &k, px, &OnePointRansac::default())
+                .expect("ransac")
+        };
+        assert_eq!(again, report);
+    }
+}
