@@ -192,7 +192,8 @@ struct DemoArgs {
     /// Sensor mode the SLAM run uses: mono, stereo, rgbd or prior.
     #[arg(long, default_value = "rgbd")]
     mode: String,
-    /// The pipeline: dense (DROID-SLAM-style, the default) or sparse (ORB-SLAM2-style).
+    /// The pipeline: dense (DROID-SLAM-style, the default), sparse (ORB-SLAM2-style) or ekf
+    /// (MonoDepth-vSLAM-style filter).
     #[arg(long, value_enum, default_value_t = PipelineArg::Dense)]
     pipeline: PipelineArg,
     /// TOML file overlaid on the default configuration (only the keys it names change; the
@@ -203,6 +204,8 @@ struct DemoArgs {
     prior: PriorArgs,
     #[command(flatten)]
     update: UpdateArgs,
+    #[command(flatten)]
+    ekf: EkfArgs,
 }
 
 /// Update-operator options.
@@ -310,6 +313,28 @@ enum PipelineArg {
     Dense,
     /// The sparse system (ORB features, tracking and local mapping).
     Sparse,
+    /// The filter system (an EKF over the camera and inverse-depth landmarks).
+    Ekf,
+}
+
+/// Filter-pipeline options (`--pipeline ekf`).
+#[derive(Args, Debug)]
+struct EkfArgs {
+    /// Motion model of --pipeline ekf: cv6 (6-DoF constant velocity) or cvtr (a vehicle's
+    /// constant velocity and turn rate; the camera's mounting is ekf.vehicle_from_cam).
+    /// Overrides ekf.motion_model.
+    #[arg(long)]
+    motion_model: Option<String>,
+}
+
+impl EkfArgs {
+    /// Overlays the options on `config.ekf`.
+    fn apply(&self, config: &mut densa::config::SlamConfig) -> Result<()> {
+        if let Some(m) = &self.motion_model {
+            config.ekf.motion_model = m.parse().map_err(|e: String| anyhow::anyhow!(e))?;
+        }
+        Ok(())
+    }
 }
 
 #[derive(Args, Debug)]
@@ -322,8 +347,8 @@ struct RunArgs {
     /// Sensor mode: mono, stereo, rgbd or prior.
     #[arg(long, default_value = "rgbd")]
     mode: String,
-    /// The pipeline: dense (DROID-SLAM-style, the default) or sparse (ORB-SLAM2-style, at the
-    /// source resolution).
+    /// The pipeline: dense (DROID-SLAM-style, the default), sparse (ORB-SLAM2-style) or ekf
+    /// (MonoDepth-vSLAM-style filter); sparse and ekf read the source resolution.
     #[arg(long, value_enum, default_value_t = PipelineArg::Dense)]
     pipeline: PipelineArg,
     /// Starting configuration: droid, tum, euroc or kitti (default: from --format).
@@ -345,6 +370,8 @@ struct RunArgs {
     prior: PriorArgs,
     #[command(flatten)]
     update: UpdateArgs,
+    #[command(flatten)]
+    ekf: EkfArgs,
 }
 
 #[derive(Args, Debug)]
@@ -730,8 +757,13 @@ fn demo(a: &DemoArgs, backend: &BackendChoice, quiet: bool) -> Result<()> {
         None => densa::config::SlamConfig::default(),
     };
     slam_config.input.resize = densa::config::InputResize::None;
+    if path == SimPath::Vehicle {
+        // The filter's vehicle model sees the street camera as it is mounted.
+        slam_config.ekf.vehicle_from_cam = densa::sim::vehicle::VEHICLE_FROM_CAM.to_storage();
+    }
     let prior = a.prior.apply(mode, &mut slam_config)?;
     a.update.apply(&mut slam_config)?;
+    a.ekf.apply(&mut slam_config)?;
     let dataset = SimDataset::new(scene, mode == SlamMode::Stereo);
     run_and_report(
         &dataset,
@@ -759,7 +791,7 @@ fn run(a: &RunArgs, backend: &BackendChoice, quiet: bool) -> Result<()> {
     };
     let base = match a.pipeline {
         PipelineArg::Dense => preset.config(),
-        PipelineArg::Sparse => preset.config().for_sparse_pipeline(),
+        PipelineArg::Sparse | PipelineArg::Ekf => preset.config().for_sparse_pipeline(),
     };
     let mut config = match &a.config {
         Some(path) => SlamConfig::overlay_toml_file(base, path)?,
@@ -773,6 +805,7 @@ fn run(a: &RunArgs, backend: &BackendChoice, quiet: bool) -> Result<()> {
     }
     let prior = a.prior.apply(mode, &mut config)?;
     a.update.apply(&mut config)?;
+    a.ekf.apply(&mut config)?;
     config.validate()?;
     // The resize rule needs the source size: open once as is (without the right images and
     // depth maps, which it does not read), then with the load options.
@@ -876,6 +909,11 @@ fn run_and_report(
         }
         PipelineArg::Sparse => {
             let (summary, _) = densa::app::run_sparse(dataset, &options, |_| bar.inc(1))?;
+            bar.finish_and_clear();
+            report_run(summary, out)
+        }
+        PipelineArg::Ekf => {
+            let (summary, _) = densa::app::run_ekf(dataset, &options, |_| bar.inc(1))?;
             bar.finish_and_clear();
             report_run(summary, out)
         }

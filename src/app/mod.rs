@@ -12,6 +12,7 @@
 pub mod batch;
 pub mod bench;
 pub mod dense;
+pub mod ekf;
 pub mod pipeline;
 pub mod run;
 pub mod sparse;
@@ -21,6 +22,7 @@ pub use dense::{
     DensePipeline, DenseRunSummary, DenseStats, MIN_IMAGE_SIDE_PX, RunOptions, check_image_size,
     check_mode_inputs, run_dense,
 };
+pub use ekf::{EkfPipeline, EkfStats, run_ekf};
 pub use pipeline::{Pipeline, PipelineOutput, PipelineStats};
 pub use run::{
     RunError, RunResult, resolve_run_backend, run_dataset, signal_name, stop_on_signals,

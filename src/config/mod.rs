@@ -664,6 +664,8 @@ pub struct SlamConfig {
     pub update: crate::update::UpdateSettings,
     /// The sparse pipeline (`--pipeline sparse`): ORB features, tracking, local mapping.
     pub sparse: crate::sparse::SparseConfig,
+    /// The filter pipeline (`--pipeline ekf`): motion model, landmarks, gating, loops.
+    pub ekf: crate::ekf::EkfConfig,
 }
 
 impl Default for SlamConfig {
@@ -685,6 +687,7 @@ impl Default for SlamConfig {
             prior: crate::prior::PriorConfig::default(),
             update: crate::update::UpdateSettings::default(),
             sparse: crate::sparse::SparseConfig::default(),
+            ekf: crate::ekf::EkfConfig::default(),
         }
     }
 }
@@ -1049,6 +1052,9 @@ impl SlamConfig {
         }
         if let Err((field, expected, got)) = self.sparse.check() {
             return Err(invalid(&format!("sparse.{field}"), expected, got));
+        }
+        if let Err((field, expected, got)) = self.ekf.check() {
+            return Err(invalid(&format!("ekf.{field}"), expected, got));
         }
         let v = &self.video;
         if !(f.warmup..=MAX_BUFFER).contains(&v.buffer) {

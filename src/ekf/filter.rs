@@ -1330,19 +1330,43 @@ mod tests {
                     },
                 )
             };
-            // Checked after each predict + update (before new landmarks join: a landmark's
-            // anchor starts as an exact copy of the camera centre, so P is only
-            // semi-definite at that instant, by construction of the parameterisation).
+            // Checked after each predict + update. Landmarks first seen in the same frame
+            // share their anchor (the camera centre then) exactly, and a cvtr anchor's
+            // height is the camera's fixed height, so until they turn Euclidean P is
+            // positive semi-definite by construction of the parameterisation: the camera
+            // block must be positive-definite, and no eigenvalue of P or of a landmark's
+            // block may be negative beyond rounding.
             let mut seen = std::collections::BTreeSet::new();
             let mut removed_some = false;
             let mut last_ids: Vec<LandmarkId> = Vec::new();
             run_sequence(&sc, 42, |step, f, _| {
                 let p = f.covariance();
                 assert!(asymmetry(p) == 0.0, "step {step}: not symmetric");
-                assert!(p.llt(Side::Lower).is_ok(), "step {step}: Cholesky failed");
+                let c = f.camera_dim();
+                let mut blocks = vec![(0, c)];
+                for id in f.landmark_ids() {
+                    let (off, kind) = f.landmark_block(id).expect("known");
+                    blocks.push((off, kind.dim()));
+                }
+                let camera = Mat::<f64>::from_fn(c, c, |i, j| p[(i, j)]);
+                assert!(
+                    camera.llt(Side::Lower).is_ok(),
+                    "step {step}: camera block not PD"
+                );
+                for (off, d) in blocks.into_iter().skip(1) {
+                    // A cvtr anchor's height is the camera's fixed height: zero variance.
+                    let b = Mat::<f64>::from_fn(d, d, |i, j| p[(off + i, off + j)]);
+                    let scale = (0..d).map(|i| b[(i, i)]).fold(0.0, f64::max);
+                    let e = min_eigenvalue(&b);
+                    assert!(
+                        e > -1e-9 * scale,
+                        "step {step}: block at {off}: eigenvalue {e}"
+                    );
+                }
                 if step % 20 == 0 {
                     let e = min_eigenvalue(p);
-                    assert!(e > 0.0, "step {step}: min eigenvalue {e}");
+                    let scale = (0..p.nrows()).map(|i| p[(i, i)]).fold(0.0, f64::max);
+                    assert!(e > -1e-9 * scale, "step {step}: min eigenvalue {e}");
                 }
                 let ids = f.landmark_ids();
                 removed_some |= last_ids.iter().any(|id| !ids.contains(id));

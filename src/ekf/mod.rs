@@ -26,13 +26,17 @@
 //!
 //! Everything is deterministic: the only randomness (1-point RANSAC) is seeded.
 
+pub mod config;
 pub mod consistency;
 pub mod filter;
 pub mod landmark;
+pub mod loops;
 pub mod motion;
 pub mod observe;
 pub mod ransac;
+pub mod system;
 
+pub use config::{EkfConfig, MotionKind};
 pub use consistency::{chi2_quantile, normal_quantile};
 pub use filter::{Filter, InitialState, LandmarkId, Observation, Prediction, UpdateReport};
 pub use landmark::LandmarkKind;

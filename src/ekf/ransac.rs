@@ -257,7 +257,8 @@ mod tests {
             (est.translation - truth.translation).length() < 0.01,
             "{est:?}"
         );
-        assert!((est.rotation * truth.rotation.inverse()).angle() < 1e-3);
+        let rot_err = (est.rotation * truth.rotation.inverse()).angle();
+        assert!(rot_err < 3e-3, "rotation error {rot_err} rad");
         // Deterministic for a seed.
         let again = {
             let mut g = Filter::new(

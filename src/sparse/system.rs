@@ -351,41 +351,19 @@ impl SparseSlam {
             self.count.count()
         };
         let features = self.extractor.extract_with_count(&grey, requested)?;
-        let depth = match self.mode {
-            SlamMode::Mono => vec![0.0; features.len()],
-            SlamMode::Rgbd => {
-                let depth = frame.depth_m.as_ref().ok_or_else(|| {
-                    SparseSlamError::Input(format!(
-                        "frame {}: rgbd mode needs a depth image (depth.txt)",
-                        frame.index
-                    ))
-                })?;
-                depth_at_keypoints(&features.keypoints, depth)
-            }
-            SlamMode::Prior => {
-                let prior = self.prior.as_mut().ok_or_else(|| {
-                    SparseSlamError::Input("prior mode needs a depth model".into())
-                })?;
-                let estimate = prior.estimate(frame, None)?;
-                depth_at_keypoints(&features.keypoints, &estimate.depth)
-            }
-            SlamMode::Stereo => {
-                let right = frame.right.as_ref().ok_or_else(|| {
-                    SparseSlamError::Input(format!(
-                        "frame {}: stereo mode needs the right image",
-                        frame.index
-                    ))
-                })?;
-                let right_grey = image::imageops::grayscale(right);
-                let right_features = self.extractor.extract_with_count(&right_grey, requested)?;
-                super::stereo::stereo_depths(
-                    (&grey, &features),
-                    (&right_grey, &right_features),
-                    self.camera.intrinsics.fx,
-                    self.camera.bf,
-                )
-            }
-        };
+        let depth = keypoint_depths(
+            frame,
+            &grey,
+            &features,
+            DepthSource {
+                mode: self.mode,
+                prior: self.prior.as_mut(),
+                extractor: &self.extractor,
+                requested,
+                fx: self.camera.intrinsics.fx,
+                bf: self.camera.bf,
+            },
+        )?;
         self.counts.requested.push(requested);
         self.counts.features.push(features.len());
         Ok(SparseFrame::new(
@@ -1337,5 +1315,69 @@ fn init_matches(
             reference.keypoints[i].angle_rad,
             current.keypoints[j].angle_rad,
         )
+    })
+}
+
+/// Where [`keypoint_depths`] finds a frame's depths.
+pub struct DepthSource<'a> {
+    /// The sensor mode: mono has none, rgbd reads the depth image, prior runs the depth
+    /// prior, stereo matches the right image.
+    pub mode: SlamMode,
+    /// The depth prior (prior mode).
+    pub prior: Option<&'a mut crate::prior::DepthPrior>,
+    /// The extractor of the right image's features (stereo mode).
+    pub extractor: &'a OrbExtractor,
+    /// Features asked of the right image (stereo mode).
+    pub requested: usize,
+    /// Focal length, pixels.
+    pub fx: f64,
+    /// Baseline times focal length of the stereo rig, metre-pixels.
+    pub bf: f64,
+}
+
+/// The depth of each of `features` (of `frame`, grey image `grey`) in `source`'s mode,
+/// metres; 0 where unknown (always in mono).
+pub fn keypoint_depths(
+    frame: &Frame,
+    grey: &image::GrayImage,
+    features: &super::OrbFeatures,
+    source: DepthSource<'_>,
+) -> Result<Vec<f32>, SparseSlamError> {
+    Ok(match source.mode {
+        SlamMode::Mono => vec![0.0; features.len()],
+        SlamMode::Rgbd => {
+            let depth = frame.depth_m.as_ref().ok_or_else(|| {
+                SparseSlamError::Input(format!(
+                    "frame {}: rgbd mode needs a depth image (depth.txt)",
+                    frame.index
+                ))
+            })?;
+            depth_at_keypoints(&features.keypoints, depth)
+        }
+        SlamMode::Prior => {
+            let prior = source
+                .prior
+                .ok_or_else(|| SparseSlamError::Input("prior mode needs a depth model".into()))?;
+            let estimate = prior.estimate(frame, None)?;
+            depth_at_keypoints(&features.keypoints, &estimate.depth)
+        }
+        SlamMode::Stereo => {
+            let right = frame.right.as_ref().ok_or_else(|| {
+                SparseSlamError::Input(format!(
+                    "frame {}: stereo mode needs the right image",
+                    frame.index
+                ))
+            })?;
+            let right_grey = image::imageops::grayscale(right);
+            let right_features = source
+                .extractor
+                .extract_with_count(&right_grey, source.requested)?;
+            super::stereo::stereo_depths(
+                (grey, features),
+                (&right_grey, &right_features),
+                source.fx,
+                source.bf,
+            )
+        }
     })
 }

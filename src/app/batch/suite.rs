@@ -6,7 +6,7 @@
 //! path = "${DENSA_DATA}/tum_rgbd_fr1_rpy"   # dataset folder
 //! format = "tum"                           # tum, euroc, kitti or folder
 //! mode = "rgbd"                            # mono, stereo, rgbd or prior
-//! pipeline = "dense"                       # optional: dense (default) or sparse
+//! pipeline = "dense"                       # optional: dense (default), sparse or ekf
 //! preset = "tum"                           # optional; default: the format's
 //! config = { ba = { iterations = 4 } }     # optional: an inline overlay, or a file path
 //! stride = 1                               # optional: --stride
@@ -83,6 +83,8 @@ impl Bounds {
 pub const DENSE_PIPELINE: &str = "dense";
 /// The sparse pipeline ([`crate::app::sparse`]).
 pub const SPARSE_PIPELINE: &str = "sparse";
+/// The filter pipeline ([`crate::app::ekf`]).
+pub const EKF_PIPELINE: &str = "ekf";
 
 /// What identifies the binary that runs the jobs: its version, and a build identity (the
 /// commit, or a digest of the executable) when known. Part of every [`JobSpec`], so that a
@@ -339,9 +341,10 @@ fn parse_job(
     let mode = required("mode")?;
     let parsed_mode: SlamMode = mode.parse().map_err(|e| format!("mode: {e}"))?;
     let pipeline = string("pipeline")?.unwrap_or_else(|| DENSE_PIPELINE.into());
-    if pipeline != DENSE_PIPELINE && pipeline != SPARSE_PIPELINE {
+    if ![DENSE_PIPELINE, SPARSE_PIPELINE, EKF_PIPELINE].contains(&pipeline.as_str()) {
         return Err(format!(
-            "unknown pipeline `{pipeline}`: expected `{DENSE_PIPELINE}` or `{SPARSE_PIPELINE}`"
+            "unknown pipeline `{pipeline}`: expected `{DENSE_PIPELINE}`, `{SPARSE_PIPELINE}` or \
+             `{EKF_PIPELINE}`"
         ));
     }
     let preset = string("preset")?;
@@ -369,7 +372,7 @@ fn parse_job(
         }
     };
     if let Some(text) = &config {
-        let base = if pipeline == SPARSE_PIPELINE {
+        let base = if pipeline != DENSE_PIPELINE {
             parsed_preset.config().for_sparse_pipeline()
         } else {
             parsed_preset.config()
