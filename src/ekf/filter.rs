@@ -595,9 +595,9 @@ impl Filter {
         };
         let pj = self.model.pose_jacobian(cam);
         let mut h_cam = [[0.0; MAX_CAMERA_DIM]; 2];
-        for r in 0..2 {
-            for k in 0..c {
-                h_cam[r][k] = (0..6).map(|i| pr.d_pose[r][i] * pj[i][k]).sum();
+        for (r, row) in h_cam.iter_mut().enumerate() {
+            for (k, v) in row.iter_mut().enumerate().take(c) {
+                *v = (0..6).map(|i| pr.d_pose[r][i] * pj[i][k]).sum();
             }
         }
         Some(Linearised {
@@ -695,8 +695,8 @@ impl Filter {
         };
         let mut ph = vec![[0.0; 2]; idx.len()];
         for (a, &ia) in idx.iter().enumerate() {
-            for r in 0..2 {
-                ph[a][r] = idx
+            for (r, v) in ph[a].iter_mut().enumerate() {
+                *v = idx
                     .iter()
                     .enumerate()
                     .map(|(b, &ib)| self.cov[(ia, ib)] * h(r, b))

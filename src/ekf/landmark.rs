@@ -77,10 +77,13 @@ pub fn bearing(theta: f64, phi: f64, world_from_bearing: &DMat3) -> (DVec3, DVec
     )
 }
 
+/// Azimuth and elevation `(θ, φ)` of a direction and their 2×3 Jacobian.
+pub type BearingAngles = ((f64, f64), [[f64; 3]; 2]);
+
 /// Azimuth and elevation `(θ, φ)` of a (not necessarily unit) world direction `h`, and the
 /// 2×3 Jacobian `∂(θ, φ)/∂h` (row-major): `θ = atan2(h_x, h_z)`, `φ = atan2(−h_y, √(h_x² + h_z²))`
 /// in the bearing frame. `None` on the polar axis or for a non-finite `h`.
-pub fn bearing_angles(h: DVec3, world_from_bearing: &DMat3) -> Option<((f64, f64), [[f64; 3]; 2])> {
+pub fn bearing_angles(h: DVec3, world_from_bearing: &DMat3) -> Option<BearingAngles> {
     let hb = world_from_bearing.transpose() * h;
     let r2 = hb.x * hb.x + hb.z * hb.z;
     let r = r2.sqrt();
@@ -141,7 +144,7 @@ pub fn linearity_index(
     let (m, _, _) = bearing(y[3], y[4], world_from_bearing);
     let h = p - camera_centre;
     let d = h.length();
-    if !(d > 0.0) || !sigma_rho.is_finite() {
+    if d.is_nan() || d <= 0.0 || !sigma_rho.is_finite() {
         return f64::INFINITY;
     }
     let cos_alpha = m.dot(h) / d;

@@ -309,8 +309,8 @@ impl LoopCloser {
         let mut best: Vec<usize> = Vec::new();
         for _ in 0..RANSAC_ITERATIONS {
             let mut sample = [0usize; 3];
-            for s in 0..3 {
-                sample[s] = rng.random_range(0..pairs.len());
+            for s in sample.iter_mut() {
+                *s = rng.random_range(0..pairs.len());
             }
             if sample[0] == sample[1] || sample[1] == sample[2] || sample[0] == sample[2] {
                 continue;

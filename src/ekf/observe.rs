@@ -56,10 +56,10 @@ pub struct Projection {
 /// `J (2×3) · M (3×3)` with `M` column-major glam.
 fn mul23(j: &[[f64; 3]; 2], m: &DMat3) -> [[f64; 3]; 2] {
     let mut out = [[0.0; 3]; 2];
-    for r in 0..2 {
-        for c in 0..3 {
+    for (r, row) in out.iter_mut().enumerate() {
+        for (c, v) in row.iter_mut().enumerate() {
             let col = m.col(c);
-            out[r][c] = j[r][0] * col.x + j[r][1] * col.y + j[r][2] * col.z;
+            *v = j[r][0] * col.x + j[r][1] * col.y + j[r][2] * col.z;
         }
     }
     out
