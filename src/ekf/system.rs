@@ -810,7 +810,12 @@ impl EkfSlam {
                     pose.1 = correction.corrections[k] * pose.1;
                 }
             }
-            let current = correction.current;
+            // The vehicle model's state lives on the ground plane: it takes the correction's
+            // yaw and ground-plane translation.
+            let current = match self.config.motion_model {
+                MotionKind::Cv6 => correction.current,
+                MotionKind::Cvtr => planar_part(&correction.current),
+            };
             if let Some(filter) = self.filter.as_mut() {
                 filter.transform_world(&current)?;
             }
@@ -882,6 +887,14 @@ impl EkfSlam {
     }
 }
 
+/// The planar part of `t` in a z-up world: its yaw about z and its x, y translation.
+fn planar_part(t: &Se3) -> Se3 {
+    let r = t.rotation.matrix();
+    let yaw = r.x_axis.y.atan2(r.x_axis.x);
+    let rotation = crate::geometry::So3::exp(DVec3::new(0.0, 0.0, yaw));
+    Se3::new(rotation, DVec3::new(t.translation.x, t.translation.y, 0.0))
+}
+
 /// Linearity index below which an inverse-depth landmark's point goes into the cloud.
 const CLOUD_MAX_LINEARITY: f64 = 1.0;
 
@@ -916,4 +929,24 @@ struct SearchResult {
     predicted_uv: Vec<DVec2>,
     /// Mean larger half-axis of the searched ellipses, pixels.
     mean_half_axis_px: f64,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_planar_part_keeps_yaw_and_ground_translation() {
+        let t = Se3::new(
+            crate::geometry::So3::exp(DVec3::new(0.01, -0.02, 0.7)),
+            DVec3::new(1.0, -2.0, 0.3),
+        );
+        let p = planar_part(&t);
+        assert!(crate::ekf::motion::planar_pose(&p).is_ok());
+        let (x, y, yaw) = crate::ekf::motion::planar_pose(&p).unwrap();
+        assert_eq!((x, y), (1.0, -2.0));
+        // The yaw of the heading of t's x axis.
+        let h = t.rotation.act(DVec3::X);
+        assert!((yaw - h.y.atan2(h.x)).abs() < 1e-12);
+    }
 }
