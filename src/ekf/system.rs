@@ -275,11 +275,21 @@ impl EkfSlam {
         self.filter.as_ref()
     }
 
-    fn initial_velocity_std(&self) -> f64 {
-        match self.config.motion_model {
-            MotionKind::Cv6 => self.config.initial_velocity_std_m_s,
-            MotionKind::Cvtr => self.config.initial_speed_std_m_s,
-        }
+    /// A filter with the camera at `world_from_cam` (known to [`INITIAL_POSE_STD`]), its
+    /// velocities at zero with the configured prior and no landmarks.
+    fn new_filter(&self, world_from_cam: Se3) -> Result<Filter, EkfSlamError> {
+        let c = &self.config;
+        let initial = InitialState {
+            world_from_cam,
+            position_std: INITIAL_POSE_STD,
+            rotation_std: INITIAL_POSE_STD,
+            velocity_std: match c.motion_model {
+                MotionKind::Cv6 => c.initial_velocity_std_m_s,
+                MotionKind::Cvtr => c.initial_speed_std_m_s,
+            },
+            angular_velocity_std: c.initial_angular_velocity_std_rad_s,
+        };
+        Ok(Filter::new(self.motion_model(), &initial)?)
     }
 
     fn motion_model(&self) -> MotionModel {
@@ -511,14 +521,7 @@ impl EkfSlam {
             MotionKind::Cvtr => self.config.vehicle_from_cam(),
         };
         self.out_from_world = world_from_cam.inverse();
-        let initial = InitialState {
-            world_from_cam,
-            position_std: INITIAL_POSE_STD,
-            rotation_std: INITIAL_POSE_STD,
-            velocity_std: self.initial_velocity_std(),
-            angular_velocity_std: self.config.initial_angular_velocity_std_rad_s,
-        };
-        self.filter = Some(Filter::new(self.motion_model(), &initial)?);
+        self.filter = Some(self.new_filter(world_from_cam)?);
         self.last_tstamp = Some(frame.tstamp_secs);
         let added = self.add_landmarks(0, keypoints, descriptors, depths, colours, &[], &[])?;
         let filter = self.filter.as_ref().expect("set above");
@@ -552,14 +555,7 @@ impl EkfSlam {
         for id in filter.landmark_ids() {
             self.retire(id);
         }
-        let initial = InitialState {
-            world_from_cam,
-            position_std: INITIAL_POSE_STD,
-            rotation_std: INITIAL_POSE_STD,
-            velocity_std: self.initial_velocity_std(),
-            angular_velocity_std: self.config.initial_angular_velocity_std_rad_s,
-        };
-        self.filter = Some(Filter::new(self.motion_model(), &initial)?);
+        self.filter = Some(self.new_filter(world_from_cam)?);
         let added = self.add_landmarks(index, keypoints, descriptors, depths, colours, &[], &[])?;
         if let Some(a) = self.counts.added.last_mut() {
             *a += added;
